@@ -1,0 +1,243 @@
+"""The ``uram-sim`` command line."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from uram_sim.city.cityfile import save_city
+from uram_sim.city.cuboids import cuboid_city
+from uram_sim.city.mesh import MESH_FORMATS, export_city_meshes
+from uram_sim.city.model import City, CityError
+from uram_sim.city.procedural import STYLE_NAMES, ProceduralCityConfig, generate_city
+from uram_sim.city.sources import SOURCE_HELP, load_source
+from uram_sim.city.stats import TileSetStats, stats_table, tile_set_stats
+from uram_sim.city.tiling import TilingConfig, tile_city
+from uram_sim.fileio import atomic_write_text
+
+
+class UsageError(Exception):
+    """A bad command-line value; the message says which and how to fix it."""
+
+
+def _city_summary(city: City) -> str:
+    cub = cuboid_city(city)
+    w, h = city.size_m
+    heights = sorted(b.height_m for b in city.buildings)
+    built = sum(b.area_m2 for b in city.buildings) / city.area_m2
+    median = heights[len(heights) // 2] if heights else float("nan")
+    return (
+        f"{city.name}: {len(city.buildings)} buildings on {w:.0f} m × {h:.0f} m, built fraction "
+        f"{built:.3f}, median height {median:.1f} m, {len(cub.boxes)} boxes "
+        f"(IoU mean {cub.mean_iou:.3f}, worst {cub.worst_iou:.3f}); source {city.source}"
+    )
+
+
+def _positive(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"{text!r} must be positive")
+    return value
+
+
+def cmd_generate(args: argparse.Namespace) -> None:
+    cfg = ProceduralCityConfig(
+        style=args.style,
+        seed=args.seed,
+        size_m=(args.size_m, args.size_m),
+        block_size_m=tuple(args.block_size_m) if args.block_size_m else None,
+        street_width_m=args.street_width_m,
+        jitter_m=args.jitter_m,
+        rotation_deg=args.rotation_deg,
+        name=args.name,
+    )
+    city = generate_city(cfg)
+    save_city(city, args.out)
+    print(_city_summary(city))
+    print(f"wrote {args.out}")
+
+
+def _tiling(args: argparse.Namespace) -> TilingConfig:
+    return TilingConfig(
+        tile_m=args.tile_m, stride_m=args.stride_m, min_built_fraction=args.min_built_fraction
+    )
+
+
+def cmd_import(args: argparse.Namespace) -> None:
+    city, lines = load_source(args.source)
+    for line in lines:
+        print(line)
+    out = Path(args.out_dir)
+    save_city(city, out / f"{city.name}.json")
+    result = tile_city(city, _tiling(args))
+    tiles_dir = out / "tiles"
+    for tile in result.tiles:
+        save_city(tile, tiles_dir / f"{tile.name}.json")
+    stats = tile_set_stats(args.source, result.tiles)
+    report = "\n".join(
+        [
+            f"# {city.name}",
+            "",
+            *[f"- {line}" for line in lines],
+            f"- {result.line(args.source)}",
+            "",
+            stats_table([stats]),
+            "",
+            f"Attribution: {city.attribution}",
+            "",
+        ]
+    )
+    atomic_write_text(out / "summary.md", report)
+    print(_city_summary(city))
+    print(result.line(args.source))
+    print(
+        f"wrote {out / (city.name + '.json')}, {len(result.tiles)} tiles in {tiles_dir}, {out / 'summary.md'}"
+    )
+
+
+def cmd_show(args: argparse.Namespace) -> None:
+    from uram_sim.viz.city_plot import plot_city_png
+
+    city, _ = load_source(args.city)
+    plot_city_png(city, args.png)
+    print(_city_summary(city))
+    print(f"wrote {args.png}")
+
+
+def _tiles_of(spec: str, args: argparse.Namespace) -> tuple[str, list[City]]:
+    path = Path(spec)
+    if path.is_dir():
+        files = sorted(path.glob("*.json"))
+        if not files:
+            raise UsageError(f"{spec}: folder holds no city .json files")
+        return f"{path.name}/", [load_source(str(f))[0] for f in files]
+    if spec.startswith("procedural:") and spec.count(":") == 1:
+        return f"{spec} (seeds 0-{args.seeds - 1})", [
+            load_source(f"{spec}:{seed}")[0] for seed in range(args.seeds)
+        ]
+    city, _ = load_source(spec)
+    label = spec if ":" in spec else path.name
+    if max(city.size_m) <= args.tile_m * 1.001:
+        return label, [city]
+    return label, list(tile_city(city, _tiling(args)).tiles)
+
+
+def cmd_stats(args: argparse.Namespace) -> None:
+    rows: list[TileSetStats] = []
+    for spec in args.sources:
+        label, tiles = _tiles_of(spec, args)
+        rows.append(tile_set_stats(label, tiles))
+    table = stats_table(rows)
+    print(table)
+    if args.markdown:
+        atomic_write_text(args.markdown, table + "\n")
+        print(f"wrote {args.markdown}")
+
+
+def cmd_mesh(args: argparse.Namespace) -> None:
+    city, _ = load_source(args.city)
+    paths = export_city_meshes(city, args.out, fmt=args.format, geometry=args.geometry)
+    print(f"wrote {len(paths)} file(s): {paths[0] if len(paths) == 1 else args.out}")
+
+
+def cmd_demo(args: argparse.Namespace) -> None:
+    from uram_sim.viz.city_plot import plot_city_png
+
+    out = Path(args.out_dir)
+    city = generate_city(ProceduralCityConfig(style="mixed", seed=args.seed))
+    save_city(city, out / "city.json")
+    plot_city_png(city, out / "city.png")
+    print(_city_summary(city))
+    print(f"wrote {out / 'city.json'} and {out / 'city.png'}")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="uram-sim", description=__doc__)
+    verbs = parser.add_subparsers(dest="verb", required=True)
+
+    city = verbs.add_parser("city", help="generate, import, show and measure cities").add_subparsers(
+        dest="city_verb", required=True
+    )
+    gen = city.add_parser("generate", help="generate a procedural OSM-style city")
+    gen.add_argument("--style", choices=STYLE_NAMES, default="midrise")
+    gen.add_argument("--seed", type=int, default=0)
+    gen.add_argument("--size-m", type=_positive, default=200.0, help="scene edge length [m]")
+    gen.add_argument(
+        "--block-size-m",
+        type=_positive,
+        nargs=2,
+        metavar=("LO", "HI"),
+        help="block size range [m] (default: the style's)",
+    )
+    gen.add_argument("--street-width-m", type=float, help="street width [m] (default: the style's)")
+    gen.add_argument("--jitter-m", type=float, default=2.0, help="block corner jitter [m]")
+    gen.add_argument("--rotation-deg", type=float, help="street grid rotation [deg] (default: from the seed)")
+    gen.add_argument("--name", help="city name (default: <style>-<seed>)")
+    gen.add_argument("--out", required=True, help="output city .json")
+    gen.set_defaults(func=cmd_generate)
+
+    tiling = argparse.ArgumentParser(add_help=False)
+    tiling.add_argument("--tile-m", type=_positive, default=200.0, help="tile edge length [m]")
+    tiling.add_argument(
+        "--stride-m", type=_positive, help="distance between tile origins [m] (default: tile)"
+    )
+    tiling.add_argument(
+        "--min-built-fraction",
+        type=float,
+        default=0.05,
+        help="drop tiles whose footprints cover less of the tile",
+    )
+
+    imp = city.add_parser(
+        "import", parents=[tiling], help="import an OSM file or a sionna-rt scene and tile it"
+    )
+    imp.add_argument("source", help=SOURCE_HELP)
+    imp.add_argument("--out-dir", required=True)
+    imp.set_defaults(func=cmd_import)
+
+    show = city.add_parser("show", help="top-down PNG: height map, footprints and boxes")
+    show.add_argument("city", help=SOURCE_HELP)
+    show.add_argument("--png", required=True)
+    show.set_defaults(func=cmd_show)
+
+    stats = city.add_parser("stats", parents=[tiling], help="tile statistics, side by side")
+    stats.add_argument("sources", nargs="+", help=f"{SOURCE_HELP}, or a folder of tiles")
+    stats.add_argument("--seeds", type=int, default=10, help="seeds per procedural:<style> without a seed")
+    stats.add_argument("--markdown", help="also write the table to this .md file")
+    stats.set_defaults(func=cmd_stats)
+
+    mesh = city.add_parser("mesh", help="export one closed mesh per building plus the ground")
+    mesh.add_argument("city", help=SOURCE_HELP)
+    mesh.add_argument("--out", required=True, help="folder (ply) or file (obj, glb)")
+    mesh.add_argument("--format", choices=MESH_FORMATS, default="ply")
+    mesh.add_argument("--geometry", choices=("boxes", "footprint"), default="boxes")
+    mesh.set_defaults(func=cmd_mesh)
+
+    demo = verbs.add_parser("demo", help="the main job on the embedded default")
+    demo.add_argument("--out-dir", default="demo-output")
+    demo.add_argument("--seed", type=int, default=0)
+    demo.set_defaults(func=cmd_demo)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the command line; returns the exit status (0 ok, 2 bad input)."""
+    args = build_parser().parse_args(argv)
+    if getattr(args, "seeds", 1) < 1:
+        print("uram-sim: error: --seeds must be at least 1", file=sys.stderr)
+        return 2
+    try:
+        args.func(args)
+    except (CityError, UsageError, ValueError) as err:
+        print(f"uram-sim: error: {err}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Pictures: city previews now; episode video and Rerun recordings later."""
