@@ -1,0 +1,191 @@
+"""3D occupancy: voxels unknown / free / occupied, fused from depth frames.
+
+Three rules, each safe on its own:
+
+1. **Ray carving.** The space a depth ray crossed before its hit is free; the voxel of the
+   hit is occupied. A ray with no return within range frees its whole length.
+2. **Columns under tops.** Cities here are 2.5D (extruded footprints): where a top surface
+   (roof or ground, see :mod:`uram_sim.mapping.surfaces`) was seen at height h, the
+   column is solid below h and free above it. A wall hit says nothing about what is above
+   it: a building taller than the drone shows the nadir camera walls, not roofs, and the
+   space above a wall hit stays unknown.
+3. **Occupied wins.** Evidence of an obstacle is never overwritten by evidence of free
+   space, so a voxel that holds both a roof edge and ground is occupied.
+
+A segment is flyable only if every voxel within the safety margin of every point along it
+is known free (unknown counts as blocked).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+
+from uram_sim.mapping.surfaces import FrameSurfaces, frame_surfaces
+from uram_sim.sim.camera import DepthFrame
+
+UNKNOWN, FREE, OCCUPIED = np.uint8(0), np.uint8(1), np.uint8(2)
+
+
+@dataclass(frozen=True)
+class VoxelGrid:
+    """A box of cubic voxels.
+
+    Attributes:
+        origin_m: ``(x, y, z)`` of the grid's lower corner [m].
+        voxel_m: Voxel edge [m].
+        shape: ``(nx, ny, nz)`` voxel counts.
+    """
+
+    origin_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    voxel_m: float = 2.0
+    shape: tuple[int, int, int] = (100, 100, 60)
+
+    def __post_init__(self) -> None:
+        if not self.voxel_m > 0 or min(self.shape) < 1:
+            raise ValueError(
+                f"VoxelGrid needs voxel_m > 0 and a positive shape, got {self.voxel_m!r}, {self.shape!r}"
+            )
+
+    @classmethod
+    def covering(
+        cls, extent_m: tuple[float, float, float, float], ceiling_m: float, voxel_m: float = 2.0
+    ) -> VoxelGrid:
+        """The grid over a city extent from the ground up to ``ceiling_m`` [m]."""
+        x0, y0, x1, y1 = extent_m
+        shape = (
+            math.ceil((x1 - x0) / voxel_m),
+            math.ceil((y1 - y0) / voxel_m),
+            math.ceil(ceiling_m / voxel_m),
+        )
+        return cls((float(x0), float(y0), 0.0), float(voxel_m), shape)
+
+    def index(self, points_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Voxel indices ``(N, 3)`` of points ``(N, 3)`` and a mask of those inside the grid."""
+        idx = np.floor((points_m - np.asarray(self.origin_m)) / self.voxel_m).astype(np.int64)
+        inside = np.all((idx >= 0) & (idx < np.asarray(self.shape)), axis=1)
+        return idx, inside
+
+
+class OccupancyMap:
+    """Voxel occupancy fused from depth frames (see the module docstring).
+
+    Args:
+        grid: The voxel grid.
+        carve_stride: Carve free space along every ``carve_stride``-th pixel ray in each
+            image direction (hits are always all used).
+    """
+
+    def __init__(self, grid: VoxelGrid, carve_stride: int = 2) -> None:
+        self.grid = grid
+        self.state = np.zeros(grid.shape, dtype=np.uint8)
+        self.carve_stride = max(1, int(carve_stride))
+        self._safe_cache: dict[int, np.ndarray] = {}
+
+    def fuse(self, frame: DepthFrame | FrameSurfaces, range_m: float | None = None) -> None:
+        """Add one depth frame.
+
+        Args:
+            frame: The frame or its :class:`FrameSurfaces`.
+            range_m: Length freed along rays without a return [m]; ``None`` frees nothing for them.
+        """
+        surf = frame if isinstance(frame, FrameSurfaces) else frame_surfaces(frame)
+        g, state = self.grid, self.state
+        free = np.zeros(g.shape, dtype=bool)
+        occupied = np.zeros(g.shape, dtype=bool)
+        # 1. ray carving (subsampled rays), stopping short of the hit voxel
+        s = self.carve_stride
+        pts = surf.points_m[::s, ::s].reshape(-1, 3)
+        hit = surf.hit[::s, ::s].reshape(-1)
+        delta = pts - surf.camera_m
+        length = np.linalg.norm(delta, axis=1)
+        if range_m is not None and not hit.all():
+            # rays without a return: free up to the range along the pixel's direction
+            missing = ~hit
+            delta[missing] = surf.rays_m[::s, ::s].reshape(-1, 3)[missing] * range_m
+            length[missing] = np.linalg.norm(delta[missing], axis=1)
+            hit = hit | missing
+        delta, length = delta[hit], length[hit]
+        step = 0.5 * g.voxel_m
+        if length.size:
+            n_samples = int(np.ceil(length.max() / step))
+            frac = (np.arange(n_samples) + 0.5) * step
+            samples = surf.camera_m + delta[:, None, :] * (frac[None, :, None] / length[:, None, None])
+            keep = frac[None, :] < (length[:, None] - 0.75 * g.voxel_m)
+            idx, inside = g.index(samples[keep])
+            idx = idx[inside]
+            free[idx[:, 0], idx[:, 1], idx[:, 2]] = True
+        # hits are occupied
+        hits = surf.points_m[surf.hit]
+        idx, inside = g.index(hits)
+        idx = idx[inside]
+        occupied[idx[:, 0], idx[:, 1], idx[:, 2]] = True
+        # 2. columns under tops: solid below the highest top seen in the column, free above
+        tops = surf.points_m[surf.top]
+        idx, inside = g.index(tops)
+        idx, tops = idx[inside], tops[inside]
+        if len(idx):
+            col_top = np.full(g.shape[:2], -1, dtype=np.int64)
+            np.maximum.at(col_top, (idx[:, 0], idx[:, 1]), idx[:, 2])
+            ix, iy = np.nonzero(col_top >= 0)
+            kz = col_top[ix, iy]
+            z = np.arange(g.shape[2])
+            below = z[None, :] <= kz[:, None]
+            occupied[ix[:, None], iy[:, None], z[None, :]] |= below & (kz[:, None] > 0)
+            free[ix[:, None], iy[:, None], z[None, :]] |= ~below
+        # 3. occupied wins, and free never overwrites occupied
+        state[free & (state != OCCUPIED)] = FREE
+        state[occupied] = OCCUPIED
+        self._safe_cache.clear()
+
+    def fuse_all(self, frames: list[DepthFrame], range_m: float | None = None) -> None:
+        """Add several frames."""
+        for f in frames:
+            self.fuse(f, range_m)
+
+    def safe_voxels(self, margin_m: float) -> np.ndarray:
+        """Voxels whose whole neighbourhood within ``margin_m`` (Chebyshev, rounded up to
+        whole voxels) is known free: a point in one is at least ``margin_m`` from anything
+        not known free."""
+        r = max(0, math.ceil(margin_m / self.grid.voxel_m - 1e-9))
+        if r not in self._safe_cache:
+            blocked = self.state != FREE
+            if r > 0:
+                blocked = ndimage.binary_dilation(blocked, structure=np.ones((2 * r + 1,) * 3, dtype=bool))
+            self._safe_cache[r] = ~blocked
+        return self._safe_cache[r]
+
+    def segment_is_free(self, start_m: np.ndarray, end_m: np.ndarray, margin_m: float = 1.5) -> bool:
+        """True if the straight segment keeps ``margin_m`` from everything not known free."""
+        return bool(
+            self.segments_are_free(
+                np.asarray(start_m, float)[None], np.asarray(end_m, float)[None], margin_m
+            )[0]
+        )
+
+    def segments_are_free(
+        self, starts_m: np.ndarray, ends_m: np.ndarray, margin_m: float = 1.5
+    ) -> np.ndarray:
+        """Vectorised :meth:`segment_is_free` for ``(N, 3)`` starts and ends; returns ``(N,)`` bools."""
+        safe = self.safe_voxels(margin_m)
+        starts, ends = np.asarray(starts_m, float), np.asarray(ends_m, float)
+        length = np.linalg.norm(ends - starts, axis=1)
+        n = max(2, int(np.ceil(length.max(initial=0.0) / (0.5 * self.grid.voxel_m))) + 1)
+        frac = np.linspace(0.0, 1.0, n)
+        samples = starts[:, None, :] + (ends - starts)[:, None, :] * frac[None, :, None]
+        idx, inside = self.grid.index(samples.reshape(-1, 3))
+        ok = inside.copy()
+        ii = idx[inside]
+        ok[inside] = safe[ii[:, 0], ii[:, 1], ii[:, 2]]
+        return ok.reshape(len(starts), n).all(axis=1)
+
+    def counts(self) -> dict[str, int]:
+        """Voxel counts per state."""
+        return {
+            "unknown": int((self.state == UNKNOWN).sum()),
+            "free": int((self.state == FREE).sum()),
+            "occupied": int((self.state == OCCUPIED).sum()),
+        }
