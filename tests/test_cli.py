@@ -65,3 +65,96 @@ def test_bad_arguments_exit_non_zero(capsys):
     with pytest.raises(SystemExit) as err:
         main(["city", "import", "x.osm", "--out-dir", "d", "--tile-m", "-5"])
     assert err.value.code == 2
+
+
+def test_fly_writes_trajectory_summary_and_video(tmp_path, capsys):
+    import json
+
+    traj, summary, video = tmp_path / "traj.csv", tmp_path / "summary.json", tmp_path / "fly.mp4"
+    argv = [
+        "fly",
+        "--city",
+        "procedural:residential:1",
+        "--start",
+        "20,20,30",
+        "--waypoints",
+        "60,30,30;60,60,25",
+        "--trajectory-out",
+        str(traj),
+        "--summary-out",
+        str(summary),
+        "--video",
+        str(video),
+    ]
+    assert main(argv) == 0
+    doc = json.loads(summary.read_text())
+    assert doc["outcome"] == "arrived" and doc["distance_m"] == pytest.approx(41.2 + 30.4, rel=0.03)
+    assert {"sim_time_s", "wall_time_s", "real_time_factor"} <= set(doc)
+    assert traj.read_text().startswith("t,x,y,z,vx,vy,vz,qw,qx,qy,qz\n")
+    import imageio.v2 as imageio
+
+    reader = imageio.get_reader(video)
+    assert reader.get_meta_data()["fps"] == 25 and reader.count_frames() > 100
+    frame = reader.get_data(10)
+    assert frame.shape == (480, 640, 3) and frame[20:150, -150:-20].std() > 0  # the depth inset
+    reader.close()
+
+
+def test_fly_into_a_building_reports_the_crash(tmp_path, capsys):
+    city = tmp_path / "c.json"
+    assert main(["city", "generate", "--style", "downtown", "--seed", "1", "--out", str(city)]) == 0
+    from uram_sim.city import load_city
+
+    b = max(load_city(city).buildings, key=lambda b: b.area_m2)
+    (cx, cy), h = b.footprint.centroid.coords[0], b.height_m / 2
+    summary = tmp_path / "s.json"
+    argv = [
+        "fly",
+        "--city",
+        str(city),
+        "--waypoints",
+        f"{cx},{cy},{h + 200};{cx},{cy},{h}",
+        "--summary-out",
+        str(summary),
+    ]
+    assert main(argv) == 0
+    import json
+
+    assert json.loads(summary.read_text())["outcome"] == "crashed"
+    assert "crashed" in capsys.readouterr().out
+
+
+def test_fly_bad_waypoints_are_clear_errors(capsys):
+    assert main(["fly", "--city", "procedural:midrise:0", "--waypoints", "1,2;3,4,5"]) == 2
+    assert "'1,2' is not a point" in capsys.readouterr().err
+    assert main(["fly", "--city", "procedural:midrise:0", "--waypoints", "10,10,30"]) == 2
+    assert "--start" in capsys.readouterr().err
+
+
+def test_bench_sim_reports_ratios(tmp_path, capsys):
+    import json
+
+    out = tmp_path / "bench.json"
+    assert (
+        main(
+            [
+                "bench",
+                "sim",
+                "--city",
+                "procedural:industrial:0",
+                "--laps",
+                "1",
+                "--repeats",
+                "1",
+                "--json-out",
+                str(out),
+            ]
+        )
+        == 0
+    )
+    doc = json.loads(out.read_text())
+    loops = {row["loop"].split(",")[1].split()[0]: row for row in doc["loops"]}
+    assert set(loops) == {"no", "gl", "raycast"}
+    assert all(0 < row["ratio_to_raw_mj_step"] < 1.5 for row in doc["loops"])
+    assert {r["resolution"] for r in doc["depth_frame_rates"]} == {"32x32", "64x64", "128x128", "256x256"}
+    assert "real-time factor" in capsys.readouterr().out

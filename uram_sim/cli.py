@@ -3,9 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import json
+import math
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+
+import numpy as np
 
 from uram_sim.city.cityfile import save_city
 from uram_sim.city.cuboids import cuboid_city
@@ -145,6 +149,78 @@ def cmd_mesh(args: argparse.Namespace) -> None:
     print(f"wrote {len(paths)} file(s): {paths[0] if len(paths) == 1 else args.out}")
 
 
+def _point(text: str) -> tuple[float, float, float]:
+    parts = text.split(",")
+    try:
+        values = tuple(float(v) for v in parts)
+    except ValueError:
+        values = ()
+    if len(values) != 3 or not all(math.isfinite(v) for v in values):
+        raise UsageError(f"{text!r} is not a point; write x,y,z in metres, e.g. 20,30,25")
+    return values  # type: ignore[return-value]
+
+
+def cmd_fly(args: argparse.Namespace) -> None:
+    from uram_sim.sim.flight import DroneSim, TrackerConfig
+    from uram_sim.sim.scene import DepthCameraConfig, SceneConfig, compile_scene
+
+    city, _ = load_source(args.city)
+    waypoints = [_point(p) for p in args.waypoints.split(";") if p.strip()]
+    start = _point(args.start) if args.start else None
+    if start is None:
+        if len(waypoints) < 2:
+            raise UsageError("give --start x,y,z, or at least two waypoints (the first is the start)")
+        start, waypoints = waypoints[0], waypoints[1:]
+    camera = DepthCameraConfig(backend=args.camera_backend, rate_hz=args.camera_rate_hz)
+    scene = compile_scene(city, config=SceneConfig(camera=camera))
+    with DroneSim(scene, TrackerConfig(max_speed_mps=args.speed_mps)) as sim:
+        sim.reset(start)
+        result = sim.fly_waypoints(waypoints)
+    summary = result.summary() | {
+        "city": city.name,
+        "start_m": list(start),
+        "waypoints_m": [list(w) for w in waypoints],
+        "camera_backend": sim.camera.name if sim.camera else None,
+    }
+    if args.trajectory_out:
+        result.trajectory.to_csv(args.trajectory_out)
+    if args.summary_out:
+        atomic_write_text(args.summary_out, json.dumps(summary, indent=1) + "\n")
+    if args.video:
+        from uram_sim.viz.video import write_flight_video
+
+        write_flight_video(
+            scene, result.trajectory, result.frames, args.video, waypoints_m=np.array([start, *waypoints])
+        )
+    print(
+        f"{result.outcome.value}: {result.distance_m:.1f} m in {result.sim_time_s:.1f} s simulated, "
+        f"{result.wall_time_s:.2f} s wall ({summary['real_time_factor']}x real time), "
+        f"{len(result.frames)} depth frames" + (f"; hit {result.crash_with}" if result.crash_with else "")
+    )
+    for label, path in (
+        ("trajectory", args.trajectory_out),
+        ("summary", args.summary_out),
+        ("video", args.video),
+    ):
+        if path:
+            print(f"wrote {label} {path}")
+
+
+def cmd_bench_sim(args: argparse.Namespace) -> None:
+    from uram_sim.bench.sim_speed import SimBenchConfig, run_sim_benchmark, sim_benchmark_markdown
+
+    city, _ = load_source(args.city)
+    result = run_sim_benchmark(city, SimBenchConfig(laps=args.laps, repeats=args.repeats))
+    text = sim_benchmark_markdown(result)
+    print(text)
+    if args.json_out:
+        atomic_write_text(args.json_out, json.dumps(result, indent=1) + "\n")
+        print(f"wrote {args.json_out}")
+    if args.markdown_out:
+        atomic_write_text(args.markdown_out, text + "\n")
+        print(f"wrote {args.markdown_out}")
+
+
 def cmd_demo(args: argparse.Namespace) -> None:
     from uram_sim.viz.city_plot import plot_city_png
 
@@ -217,6 +293,29 @@ def build_parser() -> argparse.ArgumentParser:
     mesh.add_argument("--format", choices=MESH_FORMATS, default="ply")
     mesh.add_argument("--geometry", choices=("boxes", "footprint"), default="boxes")
     mesh.set_defaults(func=cmd_mesh)
+
+    fly = verbs.add_parser("fly", help="fly the quadrotor through waypoints in MuJoCo")
+    fly.add_argument("--city", required=True, help=SOURCE_HELP)
+    fly.add_argument("--waypoints", required=True, help='"x,y,z;x,y,z;..." in metres')
+    fly.add_argument("--start", help="x,y,z start [m] (default: the first waypoint)")
+    fly.add_argument("--speed-mps", type=_positive, default=10.0, help="cruise speed [m/s]")
+    fly.add_argument("--camera-backend", choices=("auto", "gl", "raycast"), default="auto")
+    fly.add_argument(
+        "--camera-rate-hz", type=_positive, default=5.0, help="depth frames per simulated second"
+    )
+    fly.add_argument("--trajectory-out", help="CSV t,x,y,z,vx,vy,vz,qw,qx,qy,qz")
+    fly.add_argument("--summary-out", help="JSON: outcome, distance, sim and wall time")
+    fly.add_argument("--video", help="MP4 of the chase view with the depth image inset")
+    fly.set_defaults(func=cmd_fly)
+
+    bench = verbs.add_parser("bench", help="benchmarks").add_subparsers(dest="bench_verb", required=True)
+    bsim = bench.add_parser("sim", help="flight-loop speed against raw mj_step, depth frames/s per backend")
+    bsim.add_argument("--city", default="procedural:downtown:0", help=SOURCE_HELP)
+    bsim.add_argument("--laps", type=int, default=2, help="laps of the survey square per measurement")
+    bsim.add_argument("--repeats", type=int, default=3, help="repeats per measurement (the fastest is kept)")
+    bsim.add_argument("--json-out")
+    bsim.add_argument("--markdown-out")
+    bsim.set_defaults(func=cmd_bench_sim)
 
     demo = verbs.add_parser("demo", help="the main job on the embedded default")
     demo.add_argument("--out-dir", default="demo-output")

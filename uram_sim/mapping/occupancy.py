@@ -6,9 +6,10 @@ Three rules, each safe on its own:
    hit is occupied. A ray with no return within range frees its whole length.
 2. **Columns under tops.** Cities here are 2.5D (extruded footprints): where a top surface
    (roof or ground, see :mod:`uram_sim.mapping.surfaces`) was seen at height h, the
-   column is solid below h and free above it. A wall hit says nothing about what is above
-   it: a building taller than the drone shows the nadir camera walls, not roofs, and the
-   space above a wall hit stays unknown.
+   column is solid below h and free above it, unless a wall was hit in that column higher
+   than h. A wall hit says nothing about what is above it: a building taller than the
+   drone shows the nadir camera walls, not roofs, and the space above a wall hit stays
+   unknown.
 3. **Occupied wins.** Evidence of an obstacle is never overwritten by evidence of free
    space, so a voxel that holds both a roof edge and ground is occupied.
 
@@ -77,13 +78,46 @@ class OccupancyMap:
         grid: The voxel grid.
         carve_stride: Carve free space along every ``carve_stride``-th pixel ray in each
             image direction (hits are always all used).
+        wall_gate_m: A column is freed above its highest top only if no non-top hit in it
+            is higher than that top by more than this [m] (such a hit is a wall of a
+            building whose top was not seen).
     """
 
-    def __init__(self, grid: VoxelGrid, carve_stride: int = 2) -> None:
+    def __init__(self, grid: VoxelGrid, carve_stride: int = 2, wall_gate_m: float = 0.2) -> None:
         self.grid = grid
-        self.state = np.zeros(grid.shape, dtype=np.uint8)
         self.carve_stride = max(1, int(carve_stride))
+        self.wall_gate_m = wall_gate_m
+        self._evidence = np.zeros(grid.shape, dtype=np.uint8)  # rule 1: carved FREE, hit OCCUPIED
+        self._col_top_m = np.full(grid.shape[:2], -np.inf)  # rule 2: highest top seen per column
+        self._col_wall_m = np.full(grid.shape[:2], -np.inf)  # highest non-top hit per column
+        self._state: np.ndarray | None = None
         self._safe_cache: dict[int, np.ndarray] = {}
+
+    @property
+    def state(self) -> np.ndarray:
+        """``(nx, ny, nz)`` uint8: UNKNOWN, FREE or OCCUPIED."""
+        if self._state is None:
+            self._state = self._combine()
+        return self._state
+
+    def _combine(self) -> np.ndarray:
+        g = self.grid
+        state = self._evidence.copy()
+        known = np.isfinite(self._col_top_m)
+        ix, iy = np.nonzero(known)
+        top = self._col_top_m[ix, iy]
+        # z index of the voxel holding each column's top
+        kz = np.floor((np.maximum(top, g.origin_m[2]) - g.origin_m[2]) / g.voxel_m).astype(np.int64)
+        z = np.arange(g.shape[2])[None, :]
+        below = z <= kz[:, None]
+        solid = below & (top[:, None] > g.origin_m[2] + self.wall_gate_m)
+        clear = self._col_wall_m[ix, iy] <= top + self.wall_gate_m
+        above = ~below & clear[:, None]
+        sub = state[ix, iy]  # (K, nz)
+        sub[above & (sub != OCCUPIED)] = FREE
+        sub[solid] = OCCUPIED
+        state[ix, iy] = sub
+        return state
 
     def fuse(self, frame: DepthFrame | FrameSurfaces, range_m: float | None = None) -> None:
         """Add one depth frame.
@@ -93,9 +127,8 @@ class OccupancyMap:
             range_m: Length freed along rays without a return [m]; ``None`` frees nothing for them.
         """
         surf = frame if isinstance(frame, FrameSurfaces) else frame_surfaces(frame)
-        g, state = self.grid, self.state
+        g, evidence = self.grid, self._evidence
         free = np.zeros(g.shape, dtype=bool)
-        occupied = np.zeros(g.shape, dtype=bool)
         # 1. ray carving (subsampled rays), stopping short of the hit voxel
         s = self.carve_stride
         pts = surf.points_m[::s, ::s].reshape(-1, 3)
@@ -118,27 +151,21 @@ class OccupancyMap:
             idx, inside = g.index(samples[keep])
             idx = idx[inside]
             free[idx[:, 0], idx[:, 1], idx[:, 2]] = True
-        # hits are occupied
+        evidence[free & (evidence != OCCUPIED)] = FREE
+        # hits are occupied; ground hits sit at z = 0 up to rounding, inside the grid's floor
+        floor = g.origin_m[2] + 1e-6
         hits = surf.points_m[surf.hit]
+        hits[:, 2] = np.maximum(hits[:, 2], floor)
         idx, inside = g.index(hits)
         idx = idx[inside]
-        occupied[idx[:, 0], idx[:, 1], idx[:, 2]] = True
-        # 2. columns under tops: solid below the highest top seen in the column, free above
-        tops = surf.points_m[surf.top]
-        idx, inside = g.index(tops)
-        idx, tops = idx[inside], tops[inside]
-        if len(idx):
-            col_top = np.full(g.shape[:2], -1, dtype=np.int64)
-            np.maximum.at(col_top, (idx[:, 0], idx[:, 1]), idx[:, 2])
-            ix, iy = np.nonzero(col_top >= 0)
-            kz = col_top[ix, iy]
-            z = np.arange(g.shape[2])
-            below = z[None, :] <= kz[:, None]
-            occupied[ix[:, None], iy[:, None], z[None, :]] |= below & (kz[:, None] > 0)
-            free[ix[:, None], iy[:, None], z[None, :]] |= ~below
-        # 3. occupied wins, and free never overwrites occupied
-        state[free & (state != OCCUPIED)] = FREE
-        state[occupied] = OCCUPIED
+        evidence[idx[:, 0], idx[:, 1], idx[:, 2]] = OCCUPIED
+        # 2. per column: the highest top, and the highest hit that is not a top
+        for mask, target in ((surf.top, self._col_top_m), (surf.hit & ~surf.top, self._col_wall_m)):
+            pts = surf.points_m[mask]
+            idx, inside = g.index(np.column_stack([pts[:, :2], np.full(len(pts), floor)]))
+            idx, pts = idx[inside], pts[inside]
+            np.maximum.at(target, (idx[:, 0], idx[:, 1]), pts[:, 2])
+        self._state = None
         self._safe_cache.clear()
 
     def fuse_all(self, frames: list[DepthFrame], range_m: float | None = None) -> None:

@@ -42,7 +42,7 @@ class DepthCameraConfig:
     fov_deg: float = 90.0
     resolution: tuple[int, int] = (64, 64)
     range_m: float = 150.0
-    rate_hz: float = 2.0
+    rate_hz: float = 5.0
     backend: str = "auto"
 
     def __post_init__(self) -> None:
@@ -87,7 +87,7 @@ class SceneConfig:
     timestep_s: float = 0.002
     ground_margin_m: float = 100.0
     ceiling_m: float = 150.0
-    chase_offset_m: tuple[float, float, float] = (-12.0, -12.0, 8.0)
+    chase_offset_m: tuple[float, float, float] = (-5.0, -5.0, 3.0)
     cuboids: CuboidConfig = field(default_factory=CuboidConfig)
     camera: DepthCameraConfig = field(default_factory=DepthCameraConfig)
 
@@ -145,6 +145,15 @@ def compile_scene(
     diag = math.hypot(2 * half_w, 2 * half_h)
     world = spec.worldbody
 
+    spec.add_texture(
+        name="sky",
+        type=mujoco.mjtTexture.mjTEXTURE_SKYBOX,
+        builtin=mujoco.mjtBuiltin.mjBUILTIN_GRADIENT,
+        rgb1=[0.55, 0.7, 0.9],
+        rgb2=[0.95, 0.97, 1.0],
+        width=256,
+        height=256,
+    )
     spec.add_material(name="ground", rgba=[0.55, 0.58, 0.52, 1])
     spec.add_material(name="building", rgba=[0.78, 0.76, 0.72, 1])
     world.add_geom(

@@ -1,0 +1,168 @@
+"""The depth camera, and what the drone knows from it: height map and occupancy."""
+
+import numpy as np
+import pytest
+from scipy import ndimage
+from shapely.geometry import box
+
+from uram_sim.city import Building, City, GridSpec, ProceduralCityConfig, generate_city
+from uram_sim.city.raster import rasterize_city
+from uram_sim.mapping.heightmap import HeightMapFusion
+from uram_sim.mapping.occupancy import FREE, OCCUPIED, UNKNOWN, OccupancyMap, VoxelGrid
+from uram_sim.mapping.surfaces import frame_surfaces
+from uram_sim.sim.camera import GLDepthCamera, RayCastDepthCamera, make_depth_camera
+from uram_sim.sim.flight import DroneSim, Outcome
+from uram_sim.sim.scene import BUILDING_GEOM_PREFIX, DepthCameraConfig, SceneConfig, compile_scene
+
+
+@pytest.fixture(scope="module")
+def downtown():
+    return compile_scene(generate_city(ProceduralCityConfig(style="downtown", seed=3)))
+
+
+def test_scene_has_a_box_geom_per_cuboid(downtown):
+    m = downtown.model
+    names = [m.geom(i).name for i in range(m.ngeom)]
+    assert sum(n.startswith(BUILDING_GEOM_PREFIX) for n in names) == len(downtown.boxes)
+    assert "ground" in names and {m.cam(i).name for i in range(m.ncam)} == {"depth", "chase", "topdown"}
+    assert downtown.geom_building_id(int(downtown.building_geom_ids[0])) == downtown.boxes[0].building_id
+
+
+def test_gl_and_raycast_depth_agree_to_below_a_centimetre(downtown):
+    sim = DroneSim(downtown, camera=False)
+    gl, rc = (
+        GLDepthCamera(downtown, downtown.config.camera),
+        RayCastDepthCamera(downtown, downtown.config.camera),
+    )
+    diffs = []
+    try:
+        for p in [(100, 100, 60), (40, 60, 35), (150, 150, 80)]:
+            sim.reset(p)
+            a, b = gl.capture(sim.data, 0.0), rc.capture(sim.data, 0.0)
+            assert (np.isfinite(a.depth_m) == np.isfinite(b.depth_m)).mean() > 0.99
+            ok = np.isfinite(a.depth_m) & np.isfinite(b.depth_m)
+            diffs.append(np.abs(a.depth_m - b.depth_m)[ok])
+    finally:
+        gl.close()
+        gl.close()  # closing twice is harmless
+    assert np.median(np.concatenate(diffs)) < 0.01
+
+
+def test_nadir_depth_over_flat_ground_is_the_altitude():
+    scene = compile_scene(City("flat", (0, 0, 100, 100), ()))
+    sim = DroneSim(scene, camera=RayCastDepthCamera(scene, scene.config.camera))
+    sim.reset((50, 50, 25))
+    frame = sim.camera.capture(sim.data, 0.0)
+    camera_height = frame.position_m[2]
+    assert np.allclose(frame.depth_m, camera_height, atol=1e-4)  # z-depth, not ray length
+    pts, _ = frame.points_world()
+    # the footprint on the ground is 2·z·tan(ψ/2) wide
+    width = pts[:, 0].max() - pts[:, 0].min()
+    assert width == pytest.approx(2 * camera_height * np.tan(np.radians(45)) * (63 / 64), rel=0.01)
+
+
+def test_explicit_gl_backend_errors_clearly_when_mujoco_uses_another(monkeypatch, downtown):
+    monkeypatch.setenv("MUJOCO_GL", "osmesa")  # mujoco was imported with egl
+    with pytest.raises(RuntimeError, match="MUJOCO_GL"):
+        make_depth_camera(downtown, DepthCameraConfig(backend="gl"))
+    with pytest.warns(RuntimeWarning, match="ray-cast"):
+        cam = make_depth_camera(downtown, DepthCameraConfig(backend="auto"))
+    assert isinstance(cam, RayCastDepthCamera)
+
+
+def _survey(scene, altitude, spacing=40.0):
+    sim = DroneSim(scene, camera=RayCastDepthCamera(scene, scene.config.camera))
+    x0, y0, x1, y1 = scene.city.extent_m
+    sim.reset((x0 + 10, y0 + 10, altitude))
+    waypoints = []
+    for i, y in enumerate(np.arange(y0 + 10, y1, spacing)):
+        xs = (x0 + 10, x1 - 10) if i % 2 == 0 else (x1 - 10, x0 + 10)
+        waypoints += [(xs[0], y, altitude), (xs[1], y, altitude)]
+    result = sim.fly_waypoints(waypoints)
+    assert result.outcome is Outcome.ARRIVED
+    return sim, result.frames
+
+
+def test_fused_height_map_matches_the_truth_away_from_edges(downtown):
+    top = max(b.height_m for b in downtown.city.buildings)
+    _, frames = _survey(downtown, top + 15)
+    grid = GridSpec()
+    fusion = HeightMapFusion(grid)
+    fusion.fuse_all(frames)
+    truth = rasterize_city(downtown.boxes, grid)
+    interior = (ndimage.maximum_filter(truth.height_m, 3) - ndimage.minimum_filter(truth.height_m, 3)) < 1e-6
+    cells = fusion.observed & interior
+    assert fusion.observed.mean() > 0.8 and cells.sum() > 500
+    assert (np.abs(fusion.height_m - truth.height_m)[cells] <= 0.5).mean() >= 0.95
+
+
+def test_observed_area_grows_with_altitude():
+    scene = compile_scene(City("flat", (0, 0, 200, 200), ()))
+    sim = DroneSim(scene, camera=RayCastDepthCamera(scene, scene.config.camera))
+    areas = []
+    for z in (10.0, 20.0, 40.0):
+        sim.reset((100, 100, z))
+        fusion = HeightMapFusion(GridSpec(cell_m=2.0, shape=(100, 100)))
+        fusion.fuse(sim.camera.capture(sim.data, 0.0))
+        areas.append(fusion.observed.sum() * 4.0)
+    # a nadir camera with ψ = 90° sees a square of side 2·z·tan 45° (cells of 2 m straddle its edge)
+    for z, area in zip((10.0, 20.0, 40.0), areas, strict=True):
+        assert (2 * z - 4) ** 2 <= area <= (2 * z + 4) ** 2
+    assert areas[0] < areas[1] < areas[2]
+
+
+def test_space_above_a_wall_hit_stays_unknown():
+    # a 60 m tower beside a drone at 20 m: the nadir camera sees its wall, not its roof
+    city = City("tower", (0, 0, 100, 100), (Building("tower", box(55, 30, 75, 70), height_m=60),))
+    scene = compile_scene(city)
+    sim = DroneSim(scene, camera=RayCastDepthCamera(scene, scene.config.camera))
+    sim.reset((40, 50, 20))
+    frame = sim.camera.capture(sim.data, 0.0)
+    surf = frame_surfaces(frame)
+    not_top = surf.points_m[surf.hit & ~surf.top]
+    on_wall = not_top[:, 0] > 54.9
+    assert on_wall.sum() > 50
+    assert (not_top[~on_wall][:, 2] < 0.1).all()  # the rest: ground pixels at the wall's foot
+    occ = OccupancyMap(VoxelGrid.covering(city.extent_m, 80.0))
+    occ.fuse(frame, range_m=150)
+    g = occ.grid
+    ix = int((65 - g.origin_m[0]) / g.voxel_m)
+    iy = int((50 - g.origin_m[1]) / g.voxel_m)
+    column = occ.state[ix, iy]
+    assert (column[int(25 / g.voxel_m) :] == UNKNOWN).all()  # above the wall hits: never seen
+    assert not (column == FREE).any()
+    # the wall face is occupied, the street in front of it free, the roof never seen
+    assert (occ.state[int(55.5 / g.voxel_m), iy, : int(18 / g.voxel_m)] == OCCUPIED).any()
+    assert occ.state[int(45 / g.voxel_m), iy, int(10 / g.voxel_m)] == FREE
+    assert not occ.segment_is_free(np.array([40, 50, 20]), np.array([70, 50, 20]))
+    assert occ.segment_is_free(np.array([40, 50, 15]), np.array([40, 60, 10]))
+    assert not occ.segment_is_free(np.array([45, 50, 15]), np.array([53.5, 50, 15]))  # within the margin
+    # tall column over seen ground is free above the drone (2.5D), the tower's is not
+    assert occ.segment_is_free(np.array([40, 50, 15]), np.array([40, 50, 45]))
+    assert not occ.segment_is_free(np.array([45, 50, 45]), np.array([65, 50, 45]))
+
+
+def test_accepted_segments_in_a_dense_tile_never_crash():
+    from uram_sim.city.sionna_scenes import import_sionna_scene
+    from uram_sim.city.tiling import tile_city
+
+    munich, _ = import_sionna_scene("munich")
+    tile = next(t for t in tile_city(munich).tiles if t.name == "munich_r02_c03")
+    assert sum(b.area_m2 for b in tile.buildings) / tile.area_m2 > 0.45  # dense
+    scene = compile_scene(tile, config=SceneConfig())
+    sim, frames = _survey(scene, max(b.height_m for b in tile.buildings) + 15)
+    occ = OccupancyMap(VoxelGrid.covering(tile.extent_m, 120.0))
+    occ.fuse_all(frames, range_m=150)
+    rng = np.random.default_rng(1)
+    accepted = crashed = 0
+    while accepted < 100:
+        a = np.array([rng.uniform(0, 200), rng.uniform(0, 200), rng.uniform(10, 40)])
+        d = rng.normal(size=3)
+        d[2] *= 0.2
+        b = a + d / np.linalg.norm(d) * rng.uniform(20, 100)
+        if not occ.segment_is_free(a, b, margin_m=1.5):
+            continue
+        accepted += 1
+        sim.reset(a)
+        crashed += sim.fly_to(b).outcome is not Outcome.ARRIVED
+    assert crashed == 0

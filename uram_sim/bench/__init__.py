@@ -1,0 +1,1 @@
+"""Measurement: speed benchmarks now; offline and closed-loop benchmarks later."""
