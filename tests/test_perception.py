@@ -66,8 +66,9 @@ def test_explicit_gl_backend_errors_clearly_when_mujoco_uses_another(monkeypatch
     with pytest.raises(RuntimeError, match="MUJOCO_GL"):
         make_depth_camera(downtown, DepthCameraConfig(backend="gl"))
     with pytest.warns(RuntimeWarning, match="ray-cast"):
-        cam = make_depth_camera(downtown, DepthCameraConfig(backend="auto"))
+        cam = make_depth_camera(downtown, DepthCameraConfig(backend="auto", resolution=(128, 128)))
     assert isinstance(cam, RayCastDepthCamera)
+    assert isinstance(make_depth_camera(downtown, DepthCameraConfig(backend="auto")), RayCastDepthCamera)
 
 
 def _survey(scene, altitude, spacing=40.0):

@@ -13,6 +13,7 @@ import numpy as np
 
 from uram_sim.city.cityfile import save_city
 from uram_sim.city.cuboids import cuboid_city
+from uram_sim.city.grid import GridSpec
 from uram_sim.city.mesh import MESH_FORMATS, export_city_meshes
 from uram_sim.city.model import City, CityError
 from uram_sim.city.procedural import STYLE_NAMES, ProceduralCityConfig, generate_city
@@ -222,14 +223,42 @@ def cmd_bench_sim(args: argparse.Namespace) -> None:
 
 
 def cmd_demo(args: argparse.Namespace) -> None:
+    from uram_sim.mapping.heightmap import HeightMapFusion
+    from uram_sim.sim.flight import DroneSim
+    from uram_sim.sim.scene import compile_scene
     from uram_sim.viz.city_plot import plot_city_png
+    from uram_sim.viz.video import write_flight_video
 
     out = Path(args.out_dir)
     city = generate_city(ProceduralCityConfig(style="mixed", seed=args.seed))
     save_city(city, out / "city.json")
     plot_city_png(city, out / "city.png")
     print(_city_summary(city))
-    print(f"wrote {out / 'city.json'} and {out / 'city.png'}")
+    # a short survey above the roofs: the drone flies it in MuJoCo and maps what its camera sees
+    z = max((b.height_m for b in city.buildings), default=0.0) + 10.0
+    route = [(30.0, 30.0, z), (170.0, 40.0, z), (160.0, 170.0, z - 5.0), (40.0, 160.0, z)]
+    scene = compile_scene(city)
+    with DroneSim(scene) as sim:
+        sim.reset(route[0])
+        result = sim.fly_waypoints(route[1:])
+    fusion = HeightMapFusion(GridSpec())
+    fusion.fuse_all(result.frames)
+    result.trajectory.to_csv(out / "trajectory.csv")
+    summary = result.summary() | {
+        "city": city.name,
+        "observed_cells_fraction": round(float(fusion.observed.mean()), 4),
+    }
+    atomic_write_text(out / "flight.json", json.dumps(summary, indent=1) + "\n")
+    write_flight_video(
+        scene, result.trajectory, result.frames, out / "flight.mp4", waypoints_m=np.array(route)
+    )
+    print(
+        f"flight {result.outcome.value}: {result.distance_m:.0f} m in {result.sim_time_s:.1f} s simulated "
+        f"({summary['real_time_factor']}x real time), {len(result.frames)} depth frames, "
+        f"{100 * summary['observed_cells_fraction']:.0f} % of the height map observed"
+    )
+    for name in ("city.json", "city.png", "trajectory.csv", "flight.json", "flight.mp4"):
+        print(f"wrote {out / name}")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -179,15 +179,22 @@ class GLDepthCamera(DepthCamera):
             self._renderer = None
 
 
+RAYCAST_MAX_PIXELS = 96 * 96  # below this ray casting is the faster backend (uram-sim bench sim)
+
+
 def make_depth_camera(scene: SimScene, config: DepthCameraConfig | None = None) -> DepthCamera:
-    """The depth camera ``config.backend`` names; ``"auto"`` tries GL, then ray casting.
+    """The depth camera ``config.backend`` names.
+
+    ``"auto"`` takes the faster backend for the resolution — ray casting up to 96 × 96
+    pixels, GL above (falling back to ray casting, with a warning, if GL cannot start).
 
     Raises:
         RuntimeError: ``backend="gl"`` and GL cannot start; the message names the missing
             package or the ``MUJOCO_GL`` value to set.
     """
     cfg = config or scene.config.camera
-    if cfg.backend == "raycast":
+    h, w = cfg.resolution
+    if cfg.backend == "raycast" or (cfg.backend == "auto" and h * w <= RAYCAST_MAX_PIXELS):
         return RayCastDepthCamera(scene, cfg)
     try:
         return GLDepthCamera(scene, cfg)
