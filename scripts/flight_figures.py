@@ -142,9 +142,7 @@ def main() -> None:
     for name, figures in (("tracking", tracking()), ("perception", perception()), ("safety", safety())):
         for key, value in figures.items():
             rows.append(
-                f"| {name} | {key} | {value:.4g} |"
-                if isinstance(value, float)
-                else f"| {name} | {key} | {value} |"
+                f"| {name} | {key} | {value:.4g} |" if isinstance(value, float) else f"| {name} | {key} | {value} |"
             )
     table = "\n".join(["| check | figure | value |", "|---|---|---|", *rows])
     print(table)

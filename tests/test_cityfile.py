@@ -66,9 +66,7 @@ def test_bad_heights_and_duplicate_ids_are_refused(tmp_path, three_building_city
     doc["buildings"][0]["height_m"] = 0.0
     with pytest.raises(CityError, match=r"building 'a'.*not above min_height_m"):
         load_city(_write(tmp_path, doc))
-    city = City(
-        "dup", (0, 0, 10, 10), (Building("x", box(0, 0, 1, 1), 3.0), Building("x", box(2, 2, 3, 3), 3.0))
-    )
+    city = City("dup", (0, 0, 10, 10), (Building("x", box(0, 0, 1, 1), 3.0), Building("x", box(2, 2, 3, 3), 3.0)))
     with pytest.raises(CityError, match="appears twice"):
         save_city(city, tmp_path / "dup.json")
     assert not (tmp_path / "dup.json").exists()
@@ -77,9 +75,7 @@ def test_bad_heights_and_duplicate_ids_are_refused(tmp_path, three_building_city
 def test_failed_save_keeps_the_old_file(tmp_path, three_building_city):
     path = save_city(three_building_city, tmp_path / "c.json")
     before = path.read_bytes()
-    bad = three_building_city.with_buildings(
-        [*three_building_city.buildings, three_building_city.buildings[0]]
-    )
+    bad = three_building_city.with_buildings([*three_building_city.buildings, three_building_city.buildings[0]])
     with pytest.raises(CityError):
         save_city(bad, path)
     assert path.read_bytes() == before

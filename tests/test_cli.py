@@ -15,10 +15,7 @@ def test_generate_show_stats_mesh(tmp_path, capsys):
     assert main(["city", "show", str(out), "--png", str(png)]) == 0
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     md = tmp_path / "stats.md"
-    assert (
-        main(["city", "stats", str(out), "procedural:residential", "--seeds", "2", "--markdown", str(md)])
-        == 0
-    )
+    assert main(["city", "stats", str(out), "procedural:residential", "--seeds", "2", "--markdown", str(md)]) == 0
     text = capsys.readouterr().out
     assert "| source | tiles |" in text and "procedural:residential (seeds 0-1)" in text
     assert md.read_text().startswith("| source")

@@ -15,10 +15,7 @@ def _square(node_id: int, i: int, j: int) -> tuple[list[str], list[int]]:
     """Four nodes of a D×D square at grid position (i, j) and the closed ring of their ids."""
     lat, lon = LAT0 + 2 * D * i, LON0 + 2 * D * j
     corners = [(lat, lon), (lat, lon + D), (lat + D, lon + D), (lat + D, lon)]
-    nodes = [
-        f'<node id="{node_id + k}" version="1" lat="{a:.7f}" lon="{b:.7f}"/>'
-        for k, (a, b) in enumerate(corners)
-    ]
+    nodes = [f'<node id="{node_id + k}" version="1" lat="{a:.7f}" lon="{b:.7f}"/>' for k, (a, b) in enumerate(corners)]
     return nodes, [node_id + k for k in range(4)] + [node_id]
 
 
@@ -55,10 +52,7 @@ def small_osm_xml() -> str:
     outer = [(lat, lon), (lat, lon + 3 * D), (lat + 3 * D, lon + 3 * D), (lat + 3 * D, lon)]
     inner = [(lat + D, lon + D), (lat + D, lon + 2 * D), (lat + 2 * D, lon + 2 * D), (lat + 2 * D, lon + D)]
     for base, ring in ((2000, outer), (2100, inner)):
-        nodes += [
-            f'<node id="{base + k}" version="1" lat="{a:.7f}" lon="{b:.7f}"/>'
-            for k, (a, b) in enumerate(ring)
-        ]
+        nodes += [f'<node id="{base + k}" version="1" lat="{a:.7f}" lon="{b:.7f}"/>' for k, (a, b) in enumerate(ring)]
     ways.append(_way(30, [2000, 2001, 2002, 2003, 2000], {}))
     ways.append(_way(31, [2100, 2101, 2102, 2103, 2100], {}))
     relation = (
@@ -66,12 +60,7 @@ def small_osm_xml() -> str:
         '<member type="way" ref="31" role="inner"/><tag k="type" v="multipolygon"/>'
         '<tag k="building" v="yes"/><tag k="height" v="20"/></relation>'
     )
-    return (
-        "<?xml version='1.0' encoding='UTF-8'?>\n<osm version=\"0.6\">"
-        + "".join(nodes + ways)
-        + relation
-        + "</osm>"
-    )
+    return "<?xml version='1.0' encoding='UTF-8'?>\n<osm version=\"0.6\">" + "".join(nodes + ways) + relation + "</osm>"
 
 
 @pytest.fixture
@@ -101,9 +90,7 @@ def _check_small(city, summary):
     lat, lon = LAT0 + 4 * D, LON0
     geod = pyproj.Geod(ellps="WGS84")
     outer_area = abs(
-        geod.polygon_area_perimeter(
-            [lon, lon + 3 * D, lon + 3 * D, lon], [lat, lat, lat + 3 * D, lat + 3 * D]
-        )[0]
+        geod.polygon_area_perimeter([lon, lon + 3 * D, lon + 3 * D, lon], [lat, lat, lat + 3 * D, lat + 3 * D])[0]
     )
     inner_area = outer_area / 9
     assert courtyard.area == pytest.approx(outer_area - inner_area, rel=2e-3)
@@ -180,11 +167,7 @@ def _independent_counts(path):
             ways += 1
             if "height" in obj.tags:
                 heights[f"w{obj.id}"] = obj.tags["height"]
-        elif (
-            obj.is_relation()
-            and obj.tags.get("type") == "multipolygon"
-            and obj.tags.get("building", "no") != "no"
-        ):
+        elif obj.is_relation() and obj.tags.get("type") == "multipolygon" and obj.tags.get("building", "no") != "no":
             relations += 1
     return ways, relations, heights
 

@@ -68,9 +68,7 @@ def cmd_generate(args: argparse.Namespace) -> None:
 
 
 def _tiling(args: argparse.Namespace) -> TilingConfig:
-    return TilingConfig(
-        tile_m=args.tile_m, stride_m=args.stride_m, min_built_fraction=args.min_built_fraction
-    )
+    return TilingConfig(tile_m=args.tile_m, stride_m=args.stride_m, min_built_fraction=args.min_built_fraction)
 
 
 def cmd_import(args: argparse.Namespace) -> None:
@@ -100,9 +98,7 @@ def cmd_import(args: argparse.Namespace) -> None:
     atomic_write_text(out / "summary.md", report)
     print(_city_summary(city))
     print(result.line(args.source))
-    print(
-        f"wrote {out / (city.name + '.json')}, {len(result.tiles)} tiles in {tiles_dir}, {out / 'summary.md'}"
-    )
+    print(f"wrote {out / (city.name + '.json')}, {len(result.tiles)} tiles in {tiles_dir}, {out / 'summary.md'}")
 
 
 def cmd_show(args: argparse.Namespace) -> None:
@@ -122,9 +118,7 @@ def _tiles_of(spec: str, args: argparse.Namespace) -> tuple[str, list[City]]:
             raise UsageError(f"{spec}: folder holds no city .json files")
         return f"{path.name}/", [load_source(str(f))[0] for f in files]
     if spec.startswith("procedural:") and spec.count(":") == 1:
-        return f"{spec} (seeds 0-{args.seeds - 1})", [
-            load_source(f"{spec}:{seed}")[0] for seed in range(args.seeds)
-        ]
+        return f"{spec} (seeds 0-{args.seeds - 1})", [load_source(f"{spec}:{seed}")[0] for seed in range(args.seeds)]
     city, _ = load_source(spec)
     label = spec if ":" in spec else path.name
     if max(city.size_m) <= args.tile_m * 1.001:
@@ -222,6 +216,72 @@ def cmd_bench_sim(args: argparse.Namespace) -> None:
         print(f"wrote {args.markdown_out}")
 
 
+def cmd_dataset_build(args: argparse.Namespace) -> None:
+    from dataclasses import replace
+
+    from uram_sim.radio.dataset import DatasetConfig, Quality, build_dataset, fixture_config
+
+    cfg = fixture_config() if args.name == "fixture" else DatasetConfig(name=args.name)
+    if args.tx_per_scene or args.samples:
+        quality = {
+            k: Quality(args.tx_per_scene or q.tx_per_scene, int(args.samples or q.samples_per_tx), max(q.runs, 2))
+            for k, q in cfg.quality.items()
+        }
+        cfg = replace(cfg, quality=quality)
+    folder = Path(args.out_dir) if args.out_dir else None
+    manifest = build_dataset(
+        cfg,
+        folder,
+        workers=args.workers,
+        executor=args.executor,
+        splits=args.splits.split(","),
+        max_scenes=args.max_scenes,
+    )
+    built = sum(1 for s in manifest["scenes"] if s.get("sha256") and s["tx_done"] >= s["tx_count"])
+    print(
+        f"{manifest['name']}: {built} of {len(manifest['scenes'])} scenes built; "
+        f"{manifest.get('build', {}).get('seconds', 0) / 3600:.2f} h of tracing so far"
+    )
+
+
+def cmd_dataset_info(args: argparse.Namespace) -> None:
+    from uram_sim.radio.dataset import dataset_dir, dataset_summary, load_manifest
+
+    folder = dataset_dir(args.name)
+    manifest = load_manifest(folder)
+    print(
+        f"{manifest['name']} ({folder}): {len(manifest['scenes'])} scenes, {len(manifest['episodes'])} episodes, "
+        f"grid {manifest['grid']['shape']} × {manifest['grid']['cell_m']} m, "
+        f"layers {manifest['grid']['layer_heights_m']} m"
+    )
+    for split, s in dataset_summary(manifest).items():
+        rms = "–" if s["rms_db_half_median"] is None else f"{s['rms_db_half_median']:.2f} dB"
+        print(
+            f"  {split}: {s['built']}/{s['scenes']} scenes built, {s['tx']} transmitters, "
+            f"{s['samples_per_tx']:.0e} rays/tx, half-budget RMS {rms}; sources {s['sources']}"
+        )
+
+
+def cmd_dataset_verify(args: argparse.Namespace) -> None:
+    from uram_sim.radio.dataset import dataset_dir, verify_dataset
+
+    for line in verify_dataset(dataset_dir(args.name), require_complete=not args.partial):
+        print(line)
+    print("ok")
+
+
+def cmd_bench_radio(args: argparse.Namespace) -> None:
+    from uram_sim.bench.radio_speed import radio_benchmark_markdown, run_radio_benchmark
+
+    city, _ = load_source(args.city)
+    result = run_radio_benchmark(city, samples_per_tx=int(args.samples), tx_count=args.tx)
+    text = radio_benchmark_markdown(result)
+    print(text)
+    if args.json_out:
+        atomic_write_text(args.json_out, json.dumps(result, indent=1) + "\n")
+        print(f"wrote {args.json_out}")
+
+
 def cmd_demo(args: argparse.Namespace) -> None:
     from uram_sim.mapping.heightmap import HeightMapFusion
     from uram_sim.sim.flight import DroneSim
@@ -249,9 +309,7 @@ def cmd_demo(args: argparse.Namespace) -> None:
         "observed_cells_fraction": round(float(fusion.observed.mean()), 4),
     }
     atomic_write_text(out / "flight.json", json.dumps(summary, indent=1) + "\n")
-    write_flight_video(
-        scene, result.trajectory, result.frames, out / "flight.mp4", waypoints_m=np.array(route)
-    )
+    write_flight_video(scene, result.trajectory, result.frames, out / "flight.mp4", waypoints_m=np.array(route))
     print(
         f"flight {result.outcome.value}: {result.distance_m:.0f} m in {result.sim_time_s:.1f} s simulated "
         f"({summary['real_time_factor']}x real time), {len(result.frames)} depth frames, "
@@ -288,9 +346,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     tiling = argparse.ArgumentParser(add_help=False)
     tiling.add_argument("--tile-m", type=_positive, default=200.0, help="tile edge length [m]")
-    tiling.add_argument(
-        "--stride-m", type=_positive, help="distance between tile origins [m] (default: tile)"
-    )
+    tiling.add_argument("--stride-m", type=_positive, help="distance between tile origins [m] (default: tile)")
     tiling.add_argument(
         "--min-built-fraction",
         type=float,
@@ -298,9 +354,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="drop tiles whose footprints cover less of the tile",
     )
 
-    imp = city.add_parser(
-        "import", parents=[tiling], help="import an OSM file or a sionna-rt scene and tile it"
-    )
+    imp = city.add_parser("import", parents=[tiling], help="import an OSM file or a sionna-rt scene and tile it")
     imp.add_argument("source", help=SOURCE_HELP)
     imp.add_argument("--out-dir", required=True)
     imp.set_defaults(func=cmd_import)
@@ -329,9 +383,7 @@ def build_parser() -> argparse.ArgumentParser:
     fly.add_argument("--start", help="x,y,z start [m] (default: the first waypoint)")
     fly.add_argument("--speed-mps", type=_positive, default=10.0, help="cruise speed [m/s]")
     fly.add_argument("--camera-backend", choices=("auto", "gl", "raycast"), default="auto")
-    fly.add_argument(
-        "--camera-rate-hz", type=_positive, default=5.0, help="depth frames per simulated second"
-    )
+    fly.add_argument("--camera-rate-hz", type=_positive, default=5.0, help="depth frames per simulated second")
     fly.add_argument("--trajectory-out", help="CSV t,x,y,z,vx,vy,vz,qw,qx,qy,qz")
     fly.add_argument("--summary-out", help="JSON: outcome, distance, sim and wall time")
     fly.add_argument("--video", help="MP4 of the chase view with the depth image inset")
@@ -345,6 +397,34 @@ def build_parser() -> argparse.ArgumentParser:
     bsim.add_argument("--json-out")
     bsim.add_argument("--markdown-out")
     bsim.set_defaults(func=cmd_bench_sim)
+
+    brad = bench.add_parser("radio", help="dataset builder against raw RadioMapSolver calls; 1 vs 25 tx per call")
+    brad.add_argument("--city", default="procedural:midrise:0", help=SOURCE_HELP)
+    brad.add_argument("--samples", type=_positive, default=1e6, help="rays per transmitter")
+    brad.add_argument("--tx", type=int, default=25, help="transmitters")
+    brad.add_argument("--json-out")
+    brad.set_defaults(func=cmd_bench_radio)
+
+    dataset = verbs.add_parser("dataset", help="build, describe and check radio-map datasets").add_subparsers(
+        dest="dataset_verb", required=True
+    )
+    dbuild = dataset.add_parser("build", help="plan and trace a dataset (resumable)")
+    dbuild.add_argument("--name", default="uram-150", help="uram-150 (the paper's layout) or fixture (tiny, for tests)")
+    dbuild.add_argument("--out-dir", help="folder (default: assets/datasets/<name>)")
+    dbuild.add_argument("--tx-per-scene", type=int, help="transmitters per scene in every split (paper: 25)")
+    dbuild.add_argument("--samples", type=_positive, help="rays per transmitter in every split (paper scale: 1e8)")
+    dbuild.add_argument("--workers", type=int, default=1, help="scenes in parallel")
+    dbuild.add_argument("--executor", choices=("local", "ray"), default="local")
+    dbuild.add_argument("--splits", default="train,rl,eval", help="which splits to build now")
+    dbuild.add_argument("--max-scenes", type=int, help="stop after this many scenes")
+    dbuild.set_defaults(func=cmd_dataset_build)
+    dinfo = dataset.add_parser("info", help="counts, split and convergence of a dataset")
+    dinfo.add_argument("name")
+    dinfo.set_defaults(func=cmd_dataset_info)
+    dver = dataset.add_parser("verify", help="checksums, counts, no NaN, value ranges")
+    dver.add_argument("name")
+    dver.add_argument("--partial", action="store_true", help="accept a dataset whose build is not finished")
+    dver.set_defaults(func=cmd_dataset_verify)
 
     demo = verbs.add_parser("demo", help="the main job on the embedded default")
     demo.add_argument("--out-dir", default="demo-output")
@@ -361,7 +441,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     try:
         args.func(args)
-    except (CityError, UsageError, ValueError) as err:
+    except (CityError, UsageError, ValueError, RuntimeError) as err:
         print(f"uram-sim: error: {err}", file=sys.stderr)
         return 2
     return 0

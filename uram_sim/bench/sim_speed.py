@@ -48,8 +48,7 @@ def _route(city: City) -> tuple[np.ndarray, list[np.ndarray]]:
     z = max((b.height_m for b in city.buildings), default=0.0) + 15.0
     m = 0.15 * min(x1 - x0, y1 - y0)
     corners = [
-        np.array(p)
-        for p in ((x0 + m, y0 + m, z), (x1 - m, y0 + m, z), (x1 - m, y1 - m, z), (x0 + m, y1 - m, z))
+        np.array(p) for p in ((x0 + m, y0 + m, z), (x1 - m, y0 + m, z), (x1 - m, y1 - m, z), (x0 + m, y1 - m, z))
     ]
     return corners[0], [*corners[1:], corners[0]]
 

@@ -112,9 +112,7 @@ def city_from_dict(doc: Any, origin: str = "<document>") -> City:
         shell = _parse_ring(_require(item, "footprint", list, where), f"{where} footprint")
         holes = [_parse_ring(h, f"{where} hole") for h in _require(item, "holes", list, where)]
         if len(shell) < 3:
-            raise CityError(
-                f"{where}: empty footprint (a polygon needs at least three corners, got {len(shell)})"
-            )
+            raise CityError(f"{where}: empty footprint (a polygon needs at least three corners, got {len(shell)})")
         tags = _require(item, "tags", dict, where)
         if not all(isinstance(k, str) and isinstance(v, str) for k, v in tags.items()):
             raise CityError(f"{where}: tags must map strings to strings")

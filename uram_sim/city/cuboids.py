@@ -48,10 +48,7 @@ class Box:
         hx, hy = self.size_xy_m[0] / 2, self.size_xy_m[1] / 2
         c, s = math.cos(self.yaw_rad), math.sin(self.yaw_rad)
         return Polygon(
-            [
-                (cx + c * u - s * v, cy + s * u + c * v)
-                for u, v in ((-hx, -hy), (hx, -hy), (hx, hy), (-hx, hy))
-            ]
+            [(cx + c * u - s * v, cy + s * u + c * v) for u, v in ((-hx, -hy), (hx, -hy), (hx, hy), (-hx, hy))]
         )
 
     @property

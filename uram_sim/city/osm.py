@@ -168,9 +168,7 @@ def _read(path: Path) -> tuple[list[tuple[str, list, dict[str, str]]], OsmImport
             if obj.tags.get("type") == "multipolygon" and _is_building(obj.tags):
                 summary.building_relations += 1
                 building_relation_ids.append(obj.id)
-                relation_outer_ways[obj.id] = {
-                    m.ref for m in obj.members if m.type == "w" and m.role != "inner"
-                }
+                relation_outer_ways[obj.id] = {m.ref for m in obj.members if m.type == "w" and m.role != "inner"}
         elif obj.is_area() and _is_building(obj.tags):
             polygons = []
             for outer in obj.outer_rings():
@@ -189,9 +187,7 @@ def _read(path: Path) -> tuple[list[tuple[str, list, dict[str, str]]], OsmImport
     return areas, summary
 
 
-def import_osm(
-    path: str | os.PathLike[str], config: OsmImportConfig | None = None
-) -> tuple[City, OsmImportSummary]:
+def import_osm(path: str | os.PathLike[str], config: OsmImportConfig | None = None) -> tuple[City, OsmImportSummary]:
     """Import the buildings of an OSM file.
 
     Args:

@@ -257,13 +257,9 @@ def _shape_footprint(rng: np.random.Generator, lot: Polygon, style: DistrictStyl
     if min(la, lb) < 6:
         shape = "rect"
     if shape == "L":
-        cut = _frame_rect(
-            origin, a, b, la * rng.uniform(0.4, 0.65), la + 1, lb * rng.uniform(0.4, 0.65), lb + 1
-        )
+        cut = _frame_rect(origin, a, b, la * rng.uniform(0.4, 0.65), la + 1, lb * rng.uniform(0.4, 0.65), lb + 1)
         if rng.random() < 0.5:  # mirror: cut the other corner
-            cut = _frame_rect(
-                origin, a, b, -1, la * rng.uniform(0.35, 0.6), lb * rng.uniform(0.4, 0.65), lb + 1
-            )
+            cut = _frame_rect(origin, a, b, -1, la * rng.uniform(0.35, 0.6), lb * rng.uniform(0.4, 0.65), lb + 1)
         base = base.difference(cut)
     elif shape == "U":
         s0 = la * rng.uniform(0.28, 0.38)
@@ -284,9 +280,7 @@ def _height(rng: np.random.Generator, style: DistrictStyle) -> float:
     return float(max(1, round(h / style.floor_height_m)) * style.floor_height_m)
 
 
-def _mixed_style(
-    rng: np.random.Generator, block: Polygon, centre: np.ndarray, radius: float
-) -> DistrictStyle:
+def _mixed_style(rng: np.random.Generator, block: Polygon, centre: np.ndarray, radius: float) -> DistrictStyle:
     d = float(np.hypot(*(np.asarray(block.centroid.coords[0]) - centre))) / radius + rng.normal(0, 0.15)
     if d < 0.45:
         return DISTRICT_STYLES["downtown"]

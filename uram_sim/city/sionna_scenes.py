@@ -80,9 +80,7 @@ def sionna_scenes_dir() -> Path:
     try:
         folder = Path(str(distribution("sionna-rt").locate_file("sionna/rt/scenes")))
     except PackageNotFoundError:
-        raise CityError(
-            "sionna-rt is not installed; run `make setup` (it installs sionna-rt==2.2.0)"
-        ) from None
+        raise CityError("sionna-rt is not installed; run `make setup` (it installs sionna-rt==2.2.0)") from None
     if not folder.is_dir():
         raise CityError(f"sionna-rt is installed but has no scenes folder at {folder}")
     return folder

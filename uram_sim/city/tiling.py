@@ -49,8 +49,7 @@ class TilingResult:
     def line(self, source: str) -> str:
         """One summary line."""
         return (
-            f"{source}: {len(self.tiles)} tiles kept of {self.candidates} full tiles "
-            f"({self.dropped_sparse} too sparse)"
+            f"{source}: {len(self.tiles)} tiles kept of {self.candidates} full tiles ({self.dropped_sparse} too sparse)"
         )
 
 

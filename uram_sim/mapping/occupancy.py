@@ -47,14 +47,10 @@ class VoxelGrid:
 
     def __post_init__(self) -> None:
         if not self.voxel_m > 0 or min(self.shape) < 1:
-            raise ValueError(
-                f"VoxelGrid needs voxel_m > 0 and a positive shape, got {self.voxel_m!r}, {self.shape!r}"
-            )
+            raise ValueError(f"VoxelGrid needs voxel_m > 0 and a positive shape, got {self.voxel_m!r}, {self.shape!r}")
 
     @classmethod
-    def covering(
-        cls, extent_m: tuple[float, float, float, float], ceiling_m: float, voxel_m: float = 2.0
-    ) -> VoxelGrid:
+    def covering(cls, extent_m: tuple[float, float, float, float], ceiling_m: float, voxel_m: float = 2.0) -> VoxelGrid:
         """The grid over a city extent from the ground up to ``ceiling_m`` [m]."""
         x0, y0, x1, y1 = extent_m
         shape = (
@@ -188,14 +184,10 @@ class OccupancyMap:
     def segment_is_free(self, start_m: np.ndarray, end_m: np.ndarray, margin_m: float = 1.5) -> bool:
         """True if the straight segment keeps ``margin_m`` from everything not known free."""
         return bool(
-            self.segments_are_free(
-                np.asarray(start_m, float)[None], np.asarray(end_m, float)[None], margin_m
-            )[0]
+            self.segments_are_free(np.asarray(start_m, float)[None], np.asarray(end_m, float)[None], margin_m)[0]
         )
 
-    def segments_are_free(
-        self, starts_m: np.ndarray, ends_m: np.ndarray, margin_m: float = 1.5
-    ) -> np.ndarray:
+    def segments_are_free(self, starts_m: np.ndarray, ends_m: np.ndarray, margin_m: float = 1.5) -> np.ndarray:
         """Vectorised :meth:`segment_is_free` for ``(N, 3)`` starts and ends; returns ``(N,)`` bools."""
         safe = self.safe_voxels(margin_m)
         starts, ends = np.asarray(starts_m, float), np.asarray(ends_m, float)

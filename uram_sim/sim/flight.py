@@ -142,13 +142,9 @@ class Trajectory:
         if not parts:
             return cls.empty()
         # consecutive segments share their boundary sample; keep it once
-        keep = [slice(None)] + [
-            slice(1 if p.t_s[0] <= q.t_s[-1] else 0, None) for q, p in itertools.pairwise(parts)
-        ]
+        keep = [slice(None)] + [slice(1 if p.t_s[0] <= q.t_s[-1] else 0, None) for q, p in itertools.pairwise(parts)]
         fields = ("t_s", "pos_m", "vel_mps", "quat_wxyz")
-        return cls(
-            *(np.concatenate([getattr(p, f)[k] for p, k in zip(parts, keep, strict=True)]) for f in fields)
-        )
+        return cls(*(np.concatenate([getattr(p, f)[k] for p, k in zip(parts, keep, strict=True)]) for f in fields))
 
     def __len__(self) -> int:
         return len(self.t_s)
@@ -199,9 +195,7 @@ class FlightResult:
             "distance_m": round(self.distance_m, 3),
             "sim_time_s": round(self.sim_time_s, 4),
             "wall_time_s": round(self.wall_time_s, 4),
-            "real_time_factor": round(self.sim_time_s / self.wall_time_s, 2)
-            if self.wall_time_s > 0
-            else None,
+            "real_time_factor": round(self.sim_time_s / self.wall_time_s, 2) if self.wall_time_s > 0 else None,
             "crash_with": self.crash_with,
             "depth_frames": len(self.frames),
             "final_position_m": [round(float(v), 4) for v in self.trajectory.pos_m[-1]]
@@ -260,9 +254,7 @@ class DroneSim:
     def velocity_mps(self) -> np.ndarray:
         return self.data.qvel[0:3].copy()
 
-    def reset(
-        self, position_m: tuple[float, float, float] | np.ndarray, yaw_rad: float | None = None
-    ) -> None:
+    def reset(self, position_m: tuple[float, float, float] | np.ndarray, yaw_rad: float | None = None) -> None:
         """Place the drone at rest at ``position_m``, rotors at hover thrust, time 0."""
         mujoco.mj_resetData(self.model, self.data)
         yaw = self.tracker.yaw_rad if yaw_rad is None else yaw_rad
@@ -356,10 +348,7 @@ class DroneSim:
                 record()
             if stop_on_arrival and t >= end_time:
                 dx, dy, dz = qpos[0] - target[0], qpos[1] - target[1], qpos[2] - target[2]
-                if (
-                    dx * dx + dy * dy + dz * dz < tol * tol
-                    and qvel[0] ** 2 + qvel[1] ** 2 + qvel[2] ** 2 < tol_v**2
-                ):
+                if dx * dx + dy * dy + dz * dz < tol * tol and qvel[0] ** 2 + qvel[1] ** 2 + qvel[2] ** 2 < tol_v**2:
                     outcome = Outcome.ARRIVED
                     if (k + 1) % self._record_every:
                         record()
@@ -370,9 +359,7 @@ class DroneSim:
         traj = Trajectory(
             rec_t[:k_rec].copy(), rec[:k_rec, 0:3].copy(), rec[:k_rec, 3:6].copy(), rec[:k_rec, 6:10].copy()
         )
-        return FlightResult(
-            outcome, traj, frames, crash_with, float(d.time - t0), time.perf_counter() - wall0
-        )
+        return FlightResult(outcome, traj, frames, crash_with, float(d.time - t0), time.perf_counter() - wall0)
 
     def fly_to(self, waypoint_m: tuple[float, float, float] | np.ndarray) -> FlightResult:
         """Fly a straight segment from the current position to ``waypoint_m`` and stop there."""

@@ -43,9 +43,7 @@ class QuadrotorParams:
             if not getattr(self, name) > 0:
                 raise ValueError(f"QuadrotorParams.{name} must be positive, got {getattr(self, name)!r}")
         if not self.thrust_to_weight > 1.2:
-            raise ValueError(
-                f"thrust_to_weight={self.thrust_to_weight} cannot climb; use more than 1.2 (about 2)"
-            )
+            raise ValueError(f"thrust_to_weight={self.thrust_to_weight} cannot climb; use more than 1.2 (about 2)")
         if min(self.inertia_kgm2) <= 0:
             raise ValueError(f"inertia_kgm2 must be positive, got {self.inertia_kgm2!r}")
         if self.linear_drag_nspm < 0:
@@ -63,16 +61,12 @@ class QuadrotorParams:
 
     def rotor_positions_m(self) -> np.ndarray:
         """``(4, 2)`` plan positions of the rotors in the body frame [m]."""
-        return np.array(
-            [[self.arm_length_m * math.cos(a), self.arm_length_m * math.sin(a)] for a in ROTOR_ANGLES_RAD]
-        )
+        return np.array([[self.arm_length_m * math.cos(a), self.arm_length_m * math.sin(a)] for a in ROTOR_ANGLES_RAD])
 
     def allocation_matrix(self) -> np.ndarray:
         """``A`` with ``[f, Mx, My, Mz] = A @ thrusts``: collective thrust [N] and body torques [N·m]."""
         xy = self.rotor_positions_m()
-        return np.vstack(
-            [np.ones(4), xy[:, 1], -xy[:, 0], np.array(ROTOR_SIGNS) * self.yaw_torque_per_thrust_m]
-        )
+        return np.vstack([np.ones(4), xy[:, 1], -xy[:, 0], np.array(ROTOR_SIGNS) * self.yaw_torque_per_thrust_m])
 
 
 def quadrotor_spec(params: QuadrotorParams) -> mujoco.MjSpec:

@@ -49,9 +49,7 @@ class DepthCameraConfig:
         if not 0 < self.fov_deg < 170:
             raise ValueError(f"fov_deg must be in (0, 170) degrees, got {self.fov_deg!r}")
         if not 0 <= self.pitch_deg <= 90:
-            raise ValueError(
-                f"pitch_deg must be in [0, 90] degrees below the horizon, got {self.pitch_deg!r}"
-            )
+            raise ValueError(f"pitch_deg must be in [0, 90] degrees below the horizon, got {self.pitch_deg!r}")
         h, w = self.resolution
         if h < 2 or w < 2:
             raise ValueError(f"resolution must be at least (2, 2) pixels, got {self.resolution!r}")
@@ -108,11 +106,7 @@ class SimScene:
     def geom_building_id(self, geom_id: int) -> str | None:
         """The building id of a city geom, or ``None`` for the ground and the drone."""
         name = mujoco.mj_id2name(self.model, mujoco.mjtObj.mjOBJ_GEOM, geom_id) or ""
-        return (
-            name[len(BUILDING_GEOM_PREFIX) :].rsplit("/", 1)[0]
-            if name.startswith(BUILDING_GEOM_PREFIX)
-            else None
-        )
+        return name[len(BUILDING_GEOM_PREFIX) :].rsplit("/", 1)[0] if name.startswith(BUILDING_GEOM_PREFIX) else None
 
 
 def _yaw_quat(yaw: float) -> list[float]:
@@ -125,9 +119,7 @@ def _rotation_quat(rot: np.ndarray) -> list[float]:
     return q.tolist()
 
 
-def compile_scene(
-    city: City, params: QuadrotorParams | None = None, config: SceneConfig | None = None
-) -> SimScene:
+def compile_scene(city: City, params: QuadrotorParams | None = None, config: SceneConfig | None = None) -> SimScene:
     """Compile ``city`` and the quadrotor into a MuJoCo model.
 
     Args:

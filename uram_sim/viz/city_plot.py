@@ -48,16 +48,12 @@ def plot_city_png(
     fig, ax = plt.subplots(figsize=(7.5, 6.0 * city.size_m[1] / max(city.size_m[0], 1e-9)))
     x0, y0, x1, y1 = grid.extent_m
     heights = np.ma.masked_where(raster.height_m <= 0, raster.height_m)
-    image = ax.imshow(
-        heights, origin="lower", extent=(x0, x1, y0, y1), cmap="viridis", interpolation="nearest"
-    )
+    image = ax.imshow(heights, origin="lower", extent=(x0, x1, y0, y1), cmap="viridis", interpolation="nearest")
     ax.set_facecolor("#e8e8e8")
     footprints = [PolygonPatch(np.asarray(b.footprint.exterior.coords), closed=True) for b in city.buildings]
     ax.add_collection(PatchCollection(footprints, facecolor="none", edgecolor="black", linewidth=0.6))
     boxes = [PolygonPatch(np.asarray(b.polygon.exterior.coords), closed=True) for b in cuboids.boxes]
-    ax.add_collection(
-        PatchCollection(boxes, facecolor="none", edgecolor="red", linewidth=0.5, linestyle="--")
-    )
+    ax.add_collection(PatchCollection(boxes, facecolor="none", edgecolor="red", linewidth=0.5, linestyle="--"))
     cx0, cy0, cx1, cy1 = city.extent_m
     ax.set_xlim(cx0, cx1)
     ax.set_ylim(cy0, cy1)
@@ -71,9 +67,7 @@ def plot_city_png(
     )
     fig.colorbar(image, ax=ax, label="building height [m]", shrink=0.8)
     if city.attribution:
-        ax.annotate(
-            city.attribution, xy=(0, -0.1), xycoords="axes fraction", fontsize=6, color="#555555", va="top"
-        )
+        ax.annotate(city.attribution, xy=(0, -0.1), xycoords="axes fraction", fontsize=6, color="#555555", va="top")
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png", dpi=dpi, bbox_inches="tight")
     plt.close(fig)

@@ -1,0 +1,107 @@
+"""Radio datasets: the shipped fixture, resumable and extendable builds, verification."""
+
+import json
+import shutil
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from uram_sim.city import GridSpec
+from uram_sim.cli import main
+from uram_sim.radio.dataset import (
+    DATASETS_DIR,
+    DatasetConfig,
+    DatasetError,
+    Quality,
+    build_dataset,
+    load_manifest,
+    manifest_config,
+    verify_dataset,
+)
+from uram_sim.radio.field import load_shard
+
+
+def micro_config(tx: int = 1) -> DatasetConfig:
+    q = Quality(tx, 60_000, 2)
+    return DatasetConfig(
+        name="micro",
+        seed=3,
+        real_sources=(),
+        real_scenes=0,
+        procedural_styles=("residential",),
+        total_scenes=2,
+        test_fraction=0.5,
+        rl_scenes=0,
+        quality={"train": q, "rl": q, "eval": q},
+        eval_episode_tx=1,
+        grid=GridSpec(cell_m=20.0, shape=(10, 10), layer_heights_m=(20.0,)),
+    )
+
+
+def test_the_shipped_fixture_verifies():
+    folder = DATASETS_DIR / "fixture"
+    lines = verify_dataset(folder)
+    assert "4 shards verified" in lines[0]
+    manifest = load_manifest(folder)
+    assert {s["split"] for s in manifest["scenes"]} == {"train", "rl", "eval"}
+    assert manifest_config(manifest).name == "fixture"
+    s = manifest["scenes"][0]
+    fields = load_shard(folder / s["shard"], s["sha256"])
+    assert fields.gain_db.shape == (2, 2, 25, 25)
+    assert (folder / "card.md").read_text().startswith("# Dataset card: fixture")
+    episode = manifest["episodes"][0]
+    assert episode["start_m"][2] == 20.0 and episode["tx"] < s["tx_count"]
+
+
+def test_tampering_is_caught(tmp_path):
+    copy = tmp_path / "fixture"
+    shutil.copytree(DATASETS_DIR / "fixture", copy)
+    shard = next((copy / "fields").glob("*.npz"))
+    shard.write_bytes(shard.read_bytes()[:-10])
+    with pytest.raises(DatasetError, match="checksum mismatch"):
+        verify_dataset(copy)
+    assert main(["dataset", "verify", str(copy)]) == 2
+
+
+def test_build_resumes_and_extends(tmp_path):
+    folder = tmp_path / "micro"
+    build_dataset(micro_config(), folder, max_scenes=1, show_bar=False, progress=lambda _: None)
+    manifest = load_manifest(folder)
+    built = [s for s in manifest["scenes"] if s["sha256"]]
+    assert len(built) == 1
+    with pytest.raises(DatasetError, match="has no shard yet"):
+        verify_dataset(folder)
+    assert verify_dataset(folder, require_complete=False)
+    first = folder / built[0]["shard"]
+    stamp = first.stat().st_mtime_ns
+    build_dataset(micro_config(), folder, show_bar=False, progress=lambda _: None)
+    assert first.stat().st_mtime_ns == stamp  # finished shards are skipped
+    verify_dataset(folder)
+    before = load_shard(first).gain_db
+    build_dataset(micro_config(tx=2), folder, show_bar=False, progress=lambda _: None)
+    after = load_shard(first)
+    assert after.num_tx == 2 and np.array_equal(after.gain_db[0], before[0])  # extended, not redone
+    verify_dataset(folder)
+
+
+def test_dataset_cli_info_and_verify(capsys):
+    assert main(["dataset", "info", "fixture"]) == 0
+    out = capsys.readouterr().out
+    assert "4 scenes" in out and "eval: 1/1 scenes built" in out
+    assert main(["dataset", "verify", "fixture"]) == 0
+    assert main(["dataset", "verify", "no-such-dataset"]) == 2
+    assert "no dataset here" in capsys.readouterr().err
+
+
+def test_uram150_plan_follows_the_benchmark_protocol():
+    manifest = load_manifest(DATASETS_DIR / "uram-150")
+    splits = [s["split"] for s in manifest["scenes"]]
+    assert (splits.count("train"), splits.count("rl"), splits.count("eval")) == (105, 10, 35)
+    assert sum(s["source"].startswith("sionna:") for s in manifest["scenes"]) >= 60
+    assert len(manifest["episodes"]) == 175
+    q = {s["split"]: (s["tx_count"], s["samples_per_tx"]) for s in manifest["scenes"]}
+    assert q["train"][0] == 10 and q["rl"][0] == 10 and q["eval"] == (5, 40_000_000)
+    assert all(len(s["transmitters"]) == 25 for s in manifest["scenes"])
+    json.dumps(manifest)  # plain JSON
+    assert replace(micro_config(), name="x").name == "x"
