@@ -105,3 +105,15 @@ def test_uram150_plan_follows_the_benchmark_protocol():
     assert all(len(s["transmitters"]) == 25 for s in manifest["scenes"])
     json.dumps(manifest)  # plain JSON
     assert replace(micro_config(), name="x").name == "x"
+
+
+@pytest.mark.slow
+def test_build_on_a_local_ray_instance(tmp_path):
+    ray = pytest.importorskip("ray", reason="make setup installs ray (the [ray] extra)")
+    ray.init(num_cpus=1, include_dashboard=False, log_to_driver=False)
+    try:
+        build_dataset(micro_config(), tmp_path / "micro", executor="ray", show_bar=False, progress=lambda _: None)
+    finally:
+        ray.shutdown()
+    lines = verify_dataset(tmp_path / "micro")
+    assert "2 shards verified" in lines[0]

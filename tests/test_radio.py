@@ -99,10 +99,15 @@ def test_roof_pieces_are_brick_and_walls_concrete(tmp_path):
     assert 'id="ground"' in xml and "itu_very_dry_ground" in xml
     import trimesh
 
-    walls = trimesh.load(tmp_path / "meshes" / "b1_walls.ply")
-    roof = trimesh.load(tmp_path / "meshes" / "b1_roof.ply")
+    walls = trimesh.load(tmp_path / "meshes" / "b1_walls.ply", process=False)
+    roof = trimesh.load(tmp_path / "meshes" / "b1_roof.ply", process=False)
     assert walls.bounds[1][2] == pytest.approx(19.7) and roof.bounds[0][2] == pytest.approx(19.7)
     assert walls.area + roof.area == pytest.approx(2 * 400 + 4 * 20 * 20, rel=1e-6)  # the closed box, cut
+    for piece in (walls, roof):
+        # faces share vertices (diffraction needs it): only the cut rim has edges with one face
+        _, counts = np.unique(piece.edges_sorted, axis=0, return_counts=True)
+        rim = piece.vertices[np.unique(piece.edges_sorted, axis=0)[counts == 1]]
+        assert set(counts) == {1, 2} and np.allclose(rim[..., 2], 19.7)
 
 
 def _scene_fields(n_tx=2):

@@ -443,6 +443,12 @@ def build_dataset(
     return manifest
 
 
+def card_extra(folder: Path) -> str:
+    """The measured sections a dataset folder keeps beside its card (``experiments.md``)."""
+    path = folder / "experiments.md"
+    return "\n" + path.read_text(encoding="utf-8") if path.is_file() else ""
+
+
 # --- checks and the card ---------------------------------------------------------------
 
 
@@ -525,8 +531,9 @@ def dataset_summary(manifest: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def write_card(folder: Path, manifest: dict[str, Any], extra_sections: str = "") -> Path:
-    """Write ``card.md`` from the manifest (atomically)."""
+def write_card(folder: Path, manifest: dict[str, Any], extra_sections: str | None = None) -> Path:
+    """Write ``card.md`` from the manifest and the folder's ``experiments.md`` (atomically)."""
+    extra_sections = card_extra(folder) if extra_sections is None else extra_sections
     cfg = manifest["config"]
     summary = dataset_summary(manifest)
     grid = manifest["grid"]

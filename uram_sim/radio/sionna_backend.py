@@ -64,6 +64,8 @@ class RadioConfig:
         roof_band_m: Height of the brick piece below the roof [m].
         tx_per_call: Transmitters traced together in one solver call.
         thickness_m: Material thickness for the ITU models [m].
+        scattering_coefficient: Share of reflected energy scattered diffusely (0–1); only
+            matters with ``diffuse_reflection`` (the ITU models themselves scatter nothing).
     """
 
     frequency_hz: float = 2.4e9
@@ -78,6 +80,7 @@ class RadioConfig:
     roof_band_m: float = 0.3
     tx_per_call: int = 5
     thickness_m: float = 0.2
+    scattering_coefficient: float = 0.0
 
     def __post_init__(self) -> None:
         if self.materials not in MATERIALS:
@@ -92,6 +95,8 @@ def _split_at(mesh: trimesh.Trimesh, z: float) -> tuple[trimesh.Trimesh, trimesh
     """The parts of a closed mesh below and above the plane at height ``z`` (open, uncapped)."""
     below = trimesh.intersections.slice_mesh_plane(mesh, plane_normal=[0, 0, -1], plane_origin=[0, 0, z], cap=False)
     above = trimesh.intersections.slice_mesh_plane(mesh, plane_normal=[0, 0, 1], plane_origin=[0, 0, z], cap=False)
+    for part in (below, above):
+        part.merge_vertices()  # slicing duplicates vertices; diffraction needs faces that share them
     return below, above
 
 
@@ -123,7 +128,8 @@ def write_mitsuba_scene(city: City, folder: str | Path, config: RadioConfig | No
         add(f"b{k}_roof", roof, mats["roofs"])
     bsdfs = "".join(
         f'<bsdf type="itu-radio-material" id="itu_{m}"><string name="type" value="{m}"/>'
-        f'<float name="thickness" value="{cfg.thickness_m}"/></bsdf>\n'
+        f'<float name="thickness" value="{cfg.thickness_m}"/>'
+        f'<float name="scattering_coefficient" value="{cfg.scattering_coefficient}"/></bsdf>\n'
         for m in sorted(set(mats.values()))
     )
     body = "".join(
