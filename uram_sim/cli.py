@@ -282,6 +282,27 @@ def cmd_bench_radio(args: argparse.Namespace) -> None:
         print(f"wrote {args.json_out}")
 
 
+def cmd_train_recon(args: argparse.Namespace) -> None:
+    from uram_sim.recon.train import TrainConfig, train_bayes_unet
+    from uram_sim.recon.unet import UNetConfig
+
+    cfg = TrainConfig(
+        dataset=args.dataset,
+        out_dir=args.out_dir,
+        epochs=args.epochs,
+        batch_size=args.batch_size,
+        learning_rate=args.lr,
+        trajectory_mask_prob=args.trajectory_mask_prob,
+        unet=UNetConfig(width=args.width),
+        seed=args.seed,
+    )
+    stats = train_bayes_unet(cfg, resume=not args.restart)
+    print(
+        f"trained {args.out_dir}/model.pt: validation RMSE {stats['val_rmse']:.4f} (normalised), "
+        f"η = {stats['eta']:.3g}, 90 % interval coverage {100 * stats['coverage90']:.1f} %"
+    )
+
+
 def cmd_demo(args: argparse.Namespace) -> None:
     from uram_sim.mapping.heightmap import HeightMapFusion
     from uram_sim.sim.flight import DroneSim
@@ -425,6 +446,19 @@ def build_parser() -> argparse.ArgumentParser:
     dver.add_argument("name")
     dver.add_argument("--partial", action="store_true", help="accept a dataset whose build is not finished")
     dver.set_defaults(func=cmd_dataset_verify)
+
+    train = verbs.add_parser("train", help="train learned components").add_subparsers(dest="train_verb", required=True)
+    trec = train.add_parser("recon", help="train the Bayesian UNet (paper Algorithm 1); resumes")
+    trec.add_argument("--dataset", default="uram-150")
+    trec.add_argument("--out-dir", default="agents/bayes_unet")
+    trec.add_argument("--epochs", type=int, default=60)
+    trec.add_argument("--batch-size", type=int, default=64)
+    trec.add_argument("--lr", type=float, default=1e-3)
+    trec.add_argument("--width", type=int, default=16, help="channels of the first UNet stage")
+    trec.add_argument("--trajectory-mask-prob", type=float, default=0.5, help="share of flight-shaped radio masks")
+    trec.add_argument("--seed", type=int, default=0)
+    trec.add_argument("--restart", action="store_true", help="ignore an existing checkpoint")
+    trec.set_defaults(func=cmd_train_recon)
 
     demo = verbs.add_parser("demo", help="the main job on the embedded default")
     demo.add_argument("--out-dir", default="demo-output")

@@ -1,0 +1,141 @@
+"""Stage I: observations, beliefs, the registry, the baselines and the Bayesian UNet."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from uram_sim.city import GridSpec
+from uram_sim.recon import Belief, Observation, available_reconstructors, make_reconstructor, register_reconstructor
+from uram_sim.recon.masks import block_geometry_mask, iid_radio_mask, trajectory_radio_mask
+from uram_sim.recon.train import TrainConfig, load_maps, train_bayes_unet
+from uram_sim.recon.unet import BayesianUNet, UNetConfig, gaussian_nll
+
+GRID = GridSpec(cell_m=8.0, shape=(25, 25), layer_heights_m=(10.0, 30.0))
+
+
+@pytest.fixture(scope="module")
+def fixture_maps():
+    return load_maps("fixture", splits=("train", "rl", "eval"))[0]
+
+
+def _observation(target, valid, keep, seed=0):
+    rng = np.random.default_rng(seed)
+    mask = iid_radio_mask(valid, keep, rng)
+    return Observation(
+        GRID,
+        np.where(mask, target, 0).astype(np.float32),
+        mask.astype(np.int32),
+        np.zeros(GRID.shape, np.float32),
+        np.zeros(GRID.shape, bool),
+    )
+
+
+def test_masks_keep_what_they_say():
+    rng = np.random.default_rng(0)
+    valid = np.ones((2, 25, 25), bool)
+    valid[:, :5, :5] = False
+    m = iid_radio_mask(valid, 0.1, rng)
+    assert not m[~valid].any() and m.mean() == pytest.approx(0.1 * valid.mean(), abs=0.02)
+    t = trajectory_radio_mask(valid, GRID, 0.05, rng)
+    assert t.sum() >= 0.05 * valid.sum() and not t[~valid].any()
+    g = block_geometry_mask((25, 25), 5, 0.5, rng)
+    blocks = g.reshape(5, 5, 5, 5).transpose(0, 2, 1, 3).reshape(25, 25)
+    assert set(np.unique(blocks.mean(axis=1))) <= {0.0, 1.0}  # whole patches
+
+
+def test_observation_network_input_and_belief():
+    obs = Observation.from_gain_db(
+        GRID, np.full((2, 25, 25), np.nan), np.zeros((2, 25, 25), int), np.full((25, 25), 12.0), np.ones((25, 25), bool)
+    )
+    x = obs.network_input()
+    assert x.shape == (6, 25, 25) and x[4].max() == pytest.approx(0.12) and x[5].all()
+    b = Belief(np.zeros((2, 3, 3)), np.ones((2, 3, 3)), np.full((2, 3, 3), 2.0), eta=0.5)
+    assert np.allclose(b.uncertainty, 2.0) and b.total_uncertainty() == pytest.approx(36.0)
+    assert np.allclose(b.mean_gain_db, -150.0)
+
+
+def test_registry_lists_and_extends():
+    assert {"idw", "gp", "bayes_unet"} <= set(available_reconstructors())
+
+    @register_reconstructor("test-constant")
+    class Constant:
+        name = "test-constant"
+
+        def reconstruct(self, obs):
+            z = np.zeros(obs.radio.shape, np.float32)
+            return Belief(z + 0.5, z, z)
+
+    assert (
+        make_reconstructor("test-constant")
+        .reconstruct(_observation(np.zeros((2, 25, 25)), np.ones((2, 25, 25), bool), 0.1))
+        .mean.mean()
+        == 0.5
+    )
+    with pytest.raises(KeyError, match="no reconstructor named 'nope'"):
+        make_reconstructor("nope")
+
+
+@pytest.mark.parametrize("name", ["idw", "gp"])
+def test_baselines_beat_the_prior_and_know_where_they_are_unsure(name, fixture_maps):
+    rec = make_reconstructor(name)
+    errs, prior_errs = [], []
+    for i in range(len(fixture_maps.target)):
+        target, valid = fixture_maps.target[i], fixture_maps.valid[i]
+        belief = rec.reconstruct(_observation(target, valid, 0.05, seed=i))
+        assert belief.mean.shape == target.shape and np.isfinite(belief.uncertainty).all()
+        errs.append(np.sqrt(np.mean((belief.mean - target)[valid] ** 2)))
+        prior_errs.append(np.sqrt(np.mean((target[valid] - target[valid].mean()) ** 2)))
+        observed = _observation(target, valid, 0.05, seed=i).radio_observed
+        assert belief.epistemic_var[observed].mean() < belief.epistemic_var[~observed & valid].mean()
+    assert np.mean(errs) < np.mean(prior_errs)
+
+
+def test_unet_shapes_mc_dropout_and_learning():
+    torch.manual_seed(0)
+    net = BayesianUNet(UNetConfig(layers=2, width=8))
+    x = torch.rand(3, 6, 25, 25)
+    mean, logvar = net(x)
+    assert mean.shape == logvar.shape == (3, 2, 25, 25) and (mean >= 0).all() and (mean <= 1).all()
+    m, epi, ale = net.predict(x[0], samples=10)
+    assert m.shape == (2, 25, 25) and (epi > 0).any() and (ale > 0).all()
+    net.eval()
+    a, _ = net(x[:1])
+    b, _ = net(x[:1])
+    assert torch.equal(a, b)  # without MC, eval is deterministic
+    target, valid = torch.rand(3, 2, 25, 25), torch.ones(3, 2, 25, 25)
+    opt = torch.optim.Adam(net.parameters(), lr=3e-3)
+    net.train()
+    first = None
+    for _ in range(40):
+        loss = gaussian_nll(*net(x), target, valid)
+        first = first if first is not None else loss.item()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert loss.item() < first
+
+
+def test_training_writes_the_agent_and_resumes(tmp_path):
+    cfg = TrainConfig(
+        dataset="fixture",
+        out_dir=str(tmp_path / "agent"),
+        epochs=2,
+        batch_size=4,
+        unet=UNetConfig(layers=2, width=8),
+        val_fraction=0.5,
+    )
+    stats = train_bayes_unet(cfg, progress=False)
+    assert stats["eta"] > 0 and 0 <= stats["coverage90"] <= 1
+    out = tmp_path / "agent"
+    assert {p.name for p in out.iterdir()} >= {"model.pt", "checkpoint.pt", "log.csv", "train_config.json"}
+    train_bayes_unet(replace(cfg, epochs=3), progress=False)
+    rows = (out / "log.csv").read_text().splitlines()
+    assert len(rows) == 4 and rows[-1].startswith("3,")  # header + epochs 1..3, the third one resumed
+    rec = make_reconstructor("bayes_unet", model_path=out / "model.pt", samples=4)
+    maps = load_maps("fixture", splits=("eval",))[0]
+    belief = rec.reconstruct(_observation(maps.target[0], maps.valid[0], 0.05))
+    assert belief.mean.shape == (2, 25, 25) and belief.eta == pytest.approx(stats["eta"])
+    with pytest.raises(FileNotFoundError, match="uram-sim train recon"):
+        make_reconstructor("bayes_unet", model_path=tmp_path / "none.pt")

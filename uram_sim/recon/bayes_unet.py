@@ -1,0 +1,59 @@
+"""The trained Bayesian UNet as a :class:`~uram_sim.recon.registry.Reconstructor`."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from uram_sim.recon.belief import Belief, Observation
+from uram_sim.recon.registry import register_reconstructor
+from uram_sim.recon.unet import BayesianUNet, UNetConfig
+
+DEFAULT_MODEL = Path(__file__).resolve().parents[2] / "agents" / "bayes_unet" / "model.pt"
+
+
+def load_model(path: str | Path) -> tuple[BayesianUNet, dict]:
+    """The network and its saved record (η, S, statistics) from a ``model.pt``."""
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(
+            f"{p}: no trained Bayesian UNet; train one with `uram-sim train recon` "
+            f"(it writes agents/bayes_unet/model.pt)"
+        )
+    record = torch.load(p, weights_only=False, map_location="cpu")
+    cfg = record["unet"]
+    model = BayesianUNet(UNetConfig(**{**cfg, "multipliers": tuple(cfg["multipliers"])}))
+    model.load_state_dict(record["state_dict"])
+    model.eval()
+    return model, record
+
+
+@register_reconstructor("bayes_unet")
+class BayesUNetReconstructor:
+    """MC-dropout Bayesian UNet (paper §III): ``samples`` passes in one batch.
+
+    Args:
+        model_path: A ``model.pt`` written by ``uram-sim train recon``.
+        samples: MC passes S (default: the one stored with the model).
+        threads: Torch CPU threads.
+    """
+
+    name = "bayes_unet"
+
+    def __init__(self, model_path: str | Path = DEFAULT_MODEL, samples: int | None = None, threads: int = 2) -> None:
+        torch.set_num_threads(threads)
+        self.model, record = load_model(model_path)
+        self.eta = float(record["eta"])
+        self.samples = int(samples or record.get("samples", 10))
+
+    def reconstruct(self, observation: Observation) -> Belief:
+        x = torch.from_numpy(observation.network_input())
+        mean, epistemic, aleatoric = self.model.predict(x, self.samples)
+        return Belief(
+            mean.numpy().astype(np.float32),
+            epistemic.numpy().astype(np.float32),
+            aleatoric.numpy().astype(np.float32),
+            eta=self.eta,
+        )

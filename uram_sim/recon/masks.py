@@ -1,0 +1,72 @@
+"""Training masks: what a drone would have observed (paper §III-A, plus flight-shaped masks).
+
+- **Sparse radio masks**, i.i.d. Bernoulli(p_r) over the valid cells of every layer.
+- **Trajectory masks** (beyond the paper): online measurements come along flight paths, not
+  i.i.d. cells, so a mask can also be a random polyline flown through the scene at 10 Hz
+  and 10 m/s, long enough to observe about the same number of cells.
+- **Block-wise geometric masks**: the height map split into s × s patches, each kept with
+  probability p_g (p_g itself drawn from a range, as viewpoints and occlusion vary).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from uram_sim.city.grid import GridSpec
+
+
+def iid_radio_mask(valid: np.ndarray, keep: float, rng: np.random.Generator) -> np.ndarray:
+    """Bernoulli(``keep``) over the valid cells ``(layers, H, W)``."""
+    return valid & (rng.random(valid.shape) < keep)
+
+
+def trajectory_radio_mask(
+    valid: np.ndarray,
+    grid: GridSpec,
+    keep: float,
+    rng: np.random.Generator,
+    step_m: float = 1.0,
+    segment_m: tuple[float, float] = (20.0, 80.0),
+    layer_tolerance_m: float = 5.0,
+    max_length_m: float = 20_000.0,
+) -> np.ndarray:
+    """Cells a random flight observes, until about ``keep`` of the valid cells are seen.
+
+    The flight is a polyline of straight segments between random points of the scene at
+    random altitudes between the lowest and highest layer; it is sampled every
+    ``step_m`` (10 Hz at 10 m/s) and each sample marks the cell below it on its nearest
+    layer (within ``layer_tolerance_m``). Samples inside buildings are dropped.
+    """
+    mask = np.zeros(valid.shape, bool)
+    target = max(1, round(keep * valid.sum()))
+    x0, y0, x1, y1 = grid.extent_m
+    heights = np.asarray(grid.layer_heights_m)
+    p = np.array([rng.uniform(x0, x1), rng.uniform(y0, y1), rng.uniform(heights.min(), heights.max())])
+    flown = 0.0
+    while mask.sum() < target and flown < max_length_m:
+        heading = rng.uniform(0, 2 * math.pi)
+        length = rng.uniform(*segment_m)
+        q = p + length * np.array([math.cos(heading), math.sin(heading), 0.0])
+        q[0], q[1] = np.clip(q[0], x0 + 1e-3, x1 - 1e-3), np.clip(q[1], y0 + 1e-3, y1 - 1e-3)
+        q[2] = rng.uniform(heights.min(), heights.max())
+        n = max(2, int(np.linalg.norm(q - p) / step_m))
+        pts = p + (q - p) * np.linspace(0, 1, n)[:, None]
+        layer = np.argmin(np.abs(pts[:, 2:3] - heights[None]), axis=1)
+        near = np.abs(pts[:, 2] - heights[layer]) <= layer_tolerance_m
+        col = np.clip(((pts[:, 0] - x0) / grid.cell_m).astype(int), 0, grid.shape[1] - 1)
+        row = np.clip(((pts[:, 1] - y0) / grid.cell_m).astype(int), 0, grid.shape[0] - 1)
+        layer, row, col = layer[near], row[near], col[near]
+        ok = valid[layer, row, col]
+        mask[layer[ok], row[ok], col[ok]] = True
+        flown += float(np.linalg.norm(q - p))
+        p = q
+    return mask
+
+
+def block_geometry_mask(shape: tuple[int, int], patch: int, keep: float, rng: np.random.Generator) -> np.ndarray:
+    """``(H, W)``: ``patch`` × ``patch`` blocks each kept with probability ``keep``."""
+    rows, cols = math.ceil(shape[0] / patch), math.ceil(shape[1] / patch)
+    blocks = rng.random((rows, cols)) < keep
+    return np.kron(blocks, np.ones((patch, patch), bool))[: shape[0], : shape[1]]

@@ -1,0 +1,68 @@
+"""The :class:`Reconstructor` protocol and the registry that picks reconstructors by name.
+
+A user adds their own in a few lines::
+
+    from uram_sim.recon import Belief, register_reconstructor
+
+    @register_reconstructor("mean")
+    class MeanReconstructor:
+        name = "mean"
+        def reconstruct(self, obs):
+            m = obs.radio[obs.radio_observed].mean() if obs.radio_observed.any() else 0.5
+            full = np.full(obs.radio.shape, m, dtype=np.float32)
+            return Belief(full, np.zeros_like(full), np.full_like(full, 0.01))
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, Protocol, runtime_checkable
+
+from uram_sim.recon.belief import Belief, Observation
+
+
+@runtime_checkable
+class Reconstructor(Protocol):
+    """Turns an :class:`Observation` into a :class:`Belief` on the same grid."""
+
+    name: str
+
+    def reconstruct(self, observation: Observation) -> Belief: ...
+
+
+_REGISTRY: dict[str, Callable[..., Reconstructor]] = {}
+
+
+def register_reconstructor(name: str) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
+    """Class decorator (or decorator of a factory) that registers a reconstructor under ``name``."""
+
+    def wrap(factory: Callable[..., Any]) -> Callable[..., Any]:
+        if name in _REGISTRY and _REGISTRY[name] is not factory:
+            raise ValueError(f"a reconstructor named {name!r} is already registered; pick another name")
+        _REGISTRY[name] = factory
+        return factory
+
+    return wrap
+
+
+def available_reconstructors() -> list[str]:
+    """Names of the registered reconstructors."""
+    _load_builtins()
+    return sorted(_REGISTRY)
+
+
+def make_reconstructor(name: str, **kwargs: Any) -> Reconstructor:
+    """The reconstructor registered as ``name``, built with ``kwargs``.
+
+    Raises:
+        KeyError: no such name; the message lists the registered ones.
+    """
+    _load_builtins()
+    if name not in _REGISTRY:
+        raise KeyError(f"no reconstructor named {name!r}; registered: {', '.join(sorted(_REGISTRY))}")
+    return _REGISTRY[name](**kwargs)
+
+
+def _load_builtins() -> None:
+    # importing the modules registers them; kept lazy so that torch loads only when needed
+    from uram_sim.recon import baselines, bayes_unet  # noqa: F401

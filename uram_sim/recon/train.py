@@ -1,0 +1,312 @@
+"""Training the Bayesian UNet (paper Algorithm 1), readable top to bottom.
+
+Each minibatch draws fresh masks: a sparse radio mask (i.i.d. cells, or a flight-shaped
+one with probability ``trajectory_mask_prob``) whose keep rate follows the masking-ratio
+curriculum (linear from 0.8 to 0.98 over the epochs, so from 20 % to 2 % of the cells),
+and a block-wise geometric mask. The loss is the heteroscedastic NLL over valid cells.
+After training, η (the weight of the aleatoric variance in U) is calibrated on the
+validation scenes and stored with the weights.
+
+Checkpoints are written atomically after every epoch; ``resume=True`` continues from the
+last one. ``log.csv`` gets one row per epoch.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from uram_sim.city.cityfile import load_city
+from uram_sim.city.cuboids import cuboid_city
+from uram_sim.city.raster import rasterize_city
+from uram_sim.fileio import atomic_open, atomic_write_text
+from uram_sim.radio.dataset import dataset_dir, load_manifest
+from uram_sim.radio.field import CLIP_DB, grid_from_doc, load_shard, normalize_gain_db, valid_cells
+from uram_sim.recon.belief import HEIGHT_SCALE_M
+from uram_sim.recon.masks import block_geometry_mask, iid_radio_mask, trajectory_radio_mask
+from uram_sim.recon.unet import BayesianUNet, UNetConfig, gaussian_nll
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Settings of ``uram-sim train recon`` (the paper's Table of training hyperparameters as defaults).
+
+    Attributes:
+        dataset: Dataset name or folder.
+        out_dir: Where the agent goes (``model.pt``, ``checkpoint.pt``, ``log.csv``, ``train_config.json``).
+        epochs: Training epochs.
+        batch_size: Maps per minibatch.
+        learning_rate: Adam's initial step; cosine annealing to 0.
+        mask_ratio: Masking-ratio curriculum, linear from the first to the second value.
+        trajectory_mask_prob: Share of minibatch maps with a flight-shaped radio mask.
+        geometry_patch: Side of the geometric mask's patches [cells].
+        geometry_keep: Range of p_g, the keep probability of a patch.
+        input_noise_db: Gaussian noise on observed radio values, as the scanner adds [dB].
+        val_fraction: Share of the training scenes held out for validation and η.
+        unet: Architecture.
+        eval_samples: MC-dropout passes S at inference.
+        threads: Torch CPU threads.
+        seed: Seed of the split, the masks and the initialisation.
+    """
+
+    dataset: str = "uram-150"
+    out_dir: str = "agents/bayes_unet"
+    epochs: int = 60
+    batch_size: int = 64
+    learning_rate: float = 1e-3
+    mask_ratio: tuple[float, float] = (0.8, 0.98)
+    trajectory_mask_prob: float = 0.5
+    geometry_patch: int = 5
+    geometry_keep: tuple[float, float] = (0.0, 1.0)
+    input_noise_db: float = 2.0
+    val_fraction: float = 0.1
+    unet: UNetConfig = field(default_factory=UNetConfig)
+    eval_samples: int = 10
+    threads: int = 2
+    seed: int = 0
+
+
+@dataclass
+class MapSet:
+    """Training maps in memory: targets and valid cells ``(N, L, H, W)``, heights ``(N, H, W)``."""
+
+    target: np.ndarray
+    valid: np.ndarray
+    height: np.ndarray
+    scene: list[str]
+
+
+def load_maps(
+    dataset: str, splits: tuple[str, ...] = ("train",), scenes: list[str] | None = None
+) -> tuple[MapSet, Any]:
+    """Every built field of the given splits, normalised, with the scene's height map."""
+    folder = dataset_dir(dataset)
+    manifest = load_manifest(folder)
+    grid = grid_from_doc(manifest["grid"])
+    targets, valids, heights, ids = [], [], [], []
+    for s in manifest["scenes"]:
+        if s["split"] not in splits or not s.get("sha256") or (scenes is not None and s["id"] not in scenes):
+            continue
+        city = load_city(folder / s["city"])
+        height = rasterize_city(cuboid_city(city).boxes, grid).height_m
+        valid = valid_cells(city, grid)
+        fields = load_shard(folder / s["shard"], s["sha256"])
+        for t in range(fields.num_tx):
+            targets.append(normalize_gain_db(fields.gain_db[t]).astype(np.float32))
+            valids.append(valid)
+            heights.append(height)
+            ids.append(s["id"])
+    if not targets:
+        raise ValueError(f"dataset {dataset!r} has no built fields in {splits}; build it with `uram-sim dataset build`")
+    return MapSet(np.stack(targets), np.stack(valids), np.stack(heights), ids), grid
+
+
+def make_inputs(
+    maps: MapSet, idx: np.ndarray, keep: float, cfg: TrainConfig, grid: Any, rng: np.random.Generator
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """A minibatch: network inputs, targets and valid masks for the maps ``idx``."""
+    n_layers = maps.target.shape[1]
+    xs = []
+    for i in idx:
+        valid = maps.valid[i]
+        if rng.random() < cfg.trajectory_mask_prob:
+            radio_mask = trajectory_radio_mask(valid, grid, keep, rng)
+        else:
+            radio_mask = iid_radio_mask(valid, keep, rng)
+        noisy = maps.target[i] + rng.normal(0, cfg.input_noise_db / CLIP_DB, size=radio_mask.shape)
+        radio = np.where(radio_mask, np.clip(noisy, 0, 1), 0.0)
+        geo = block_geometry_mask(grid.shape, cfg.geometry_patch, rng.uniform(*cfg.geometry_keep), rng)
+        xs.append(
+            np.concatenate(
+                [radio, radio_mask, (np.where(geo, maps.height[i], 0) / HEIGHT_SCALE_M)[None], geo[None]]
+            ).astype(np.float32)
+        )
+    x = torch.from_numpy(np.stack(xs))
+    assert x.shape[1] == 2 * n_layers + 2
+    return x, torch.from_numpy(maps.target[idx]), torch.from_numpy(maps.valid[idx].astype(np.float32))
+
+
+def _split_scenes(scenes: list[str], fraction: float, seed: int) -> set[str]:
+    unique = sorted(set(scenes))
+    n_val = max(1, round(fraction * len(unique))) if len(unique) > 1 else 0
+    return set(np.random.default_rng(seed).permutation(unique)[:n_val].tolist())
+
+
+def _subset(maps: MapSet, keep: np.ndarray) -> MapSet:
+    return MapSet(
+        maps.target[keep], maps.valid[keep], maps.height[keep], [s for s, k in zip(maps.scene, keep, strict=True) if k]
+    )
+
+
+@torch.no_grad()
+def calibrate_eta(
+    model: BayesianUNet, maps: MapSet, cfg: TrainConfig, grid: Any, keep: float = 0.02, seed: int = 1
+) -> tuple[float, dict[str, float]]:
+    """η minimising the Gaussian NLL of validation errors under U = epistemic + η·aleatoric."""
+    rng = np.random.default_rng(seed)
+    errs, epi, ale = [], [], []
+    for i in range(len(maps.target)):
+        x, target, valid = make_inputs(maps, np.array([i]), keep, cfg, grid, rng)
+        mean, e, a = model.predict(x[0], cfg.eval_samples)
+        v = valid[0].bool()
+        errs.append(((mean - target[0]) ** 2)[v].numpy())
+        epi.append(e[v].numpy())
+        ale.append(a[v].numpy())
+    err2, epi_v, ale_v = np.concatenate(errs), np.concatenate(epi), np.concatenate(ale)
+    etas = np.exp(np.linspace(math.log(1e-3), math.log(100), 121))
+    nll = [np.mean(0.5 * (err2 / (epi_v + eta * ale_v) + np.log(epi_v + eta * ale_v))) for eta in etas]
+    eta = float(etas[int(np.argmin(nll))])
+    u = epi_v + eta * ale_v
+    z = np.sqrt(err2 / u)
+    stats = {
+        "eta": eta,
+        "val_rmse": float(np.sqrt(err2.mean())),
+        "coverage90": float(np.mean(z <= 1.6449)),
+        "coverage50": float(np.mean(z <= 0.6745)),
+    }
+    return eta, stats
+
+
+def train_bayes_unet(cfg: TrainConfig, resume: bool = True, progress: bool = True) -> dict[str, Any]:
+    """Train (or continue training) the Bayesian UNet; returns the final statistics."""
+    torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    out = Path(cfg.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    maps, grid = load_maps(cfg.dataset)
+    if maps.target.shape[1] != cfg.unet.layers:
+        raise ValueError(f"the dataset has {maps.target.shape[1]} layers, UNetConfig.layers is {cfg.unet.layers}")
+    val_scenes = _split_scenes(maps.scene, cfg.val_fraction, cfg.seed)
+    is_val = np.array([s in val_scenes for s in maps.scene])
+    train, val = _subset(maps, ~is_val), _subset(maps, is_val)
+    if len(train.target) == 0:
+        raise ValueError("no training maps left after the validation split; lower val_fraction")
+    model = BayesianUNet(cfg.unet)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.learning_rate)
+    steps_per_epoch = max(1, math.ceil(len(train.target) / cfg.batch_size))
+    total_steps = cfg.epochs * steps_per_epoch
+    start_epoch, rng = 0, np.random.default_rng(cfg.seed)
+    ckpt_path = out / "checkpoint.pt"
+    if resume and ckpt_path.is_file():
+        ckpt = torch.load(ckpt_path, weights_only=False)
+        model.load_state_dict(ckpt["model"])
+        opt.load_state_dict(ckpt["optimizer"])
+        start_epoch, rng = ckpt["epoch"], ckpt["rng"]
+    atomic_write_text(out / "train_config.json", json.dumps(_config_doc(cfg), indent=1) + "\n")
+    log_path = out / "log.csv"
+    rows = _read_log(log_path)[:start_epoch]
+    t_start = time.perf_counter()
+    for epoch in tqdm(
+        range(start_epoch, cfg.epochs), desc="train recon", disable=not progress, initial=start_epoch, total=cfg.epochs
+    ):
+        ratio = cfg.mask_ratio[0] + (cfg.mask_ratio[1] - cfg.mask_ratio[0]) * epoch / max(1, cfg.epochs - 1)
+        keep = 1.0 - ratio
+        model.train()
+        order = rng.permutation(len(train.target))
+        losses = []
+        for b in range(steps_per_epoch):
+            # cosine annealing from the global step, so a resumed run continues the same schedule
+            step = epoch * steps_per_epoch + b
+            for group in opt.param_groups:
+                group["lr"] = 0.5 * cfg.learning_rate * (1 + math.cos(math.pi * step / total_steps))
+            idx = order[b * cfg.batch_size : (b + 1) * cfg.batch_size]
+            x, target, valid = make_inputs(train, idx, keep, cfg, grid, rng)
+            mean, logvar = model(x)
+            loss = gaussian_nll(mean, logvar, target, valid)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            losses.append(loss.item())
+        row = {
+            "epoch": epoch + 1,
+            "keep": round(keep, 4),
+            "train_nll": float(np.mean(losses)),
+            "lr": opt.param_groups[0]["lr"],
+            "seconds": round(time.perf_counter() - t_start, 1),
+        }
+        if len(val.target):
+            row |= _validate(model, val, cfg, grid, keep)
+        rows.append(row)
+        _write_log(log_path, rows)
+        buffer = io.BytesIO()
+        torch.save(
+            {
+                "model": model.state_dict(),
+                "optimizer": opt.state_dict(),
+                "epoch": epoch + 1,
+                "rng": rng,
+                "config": _config_doc(cfg),
+            },
+            buffer,
+        )
+        with atomic_open(ckpt_path, "wb") as f:
+            f.write(buffer.getvalue())
+    eta, stats = calibrate_eta(model, val if len(val.target) else train, cfg, grid)
+    save_model(
+        model,
+        out / "model.pt",
+        eta,
+        cfg,
+        stats | {"train_maps": len(train.target), "val_maps": len(val.target), "epochs": cfg.epochs},
+    )
+    return stats
+
+
+@torch.no_grad()
+def _validate(model: BayesianUNet, val: MapSet, cfg: TrainConfig, grid: Any, keep: float) -> dict[str, float]:
+    model.eval()
+    rng = np.random.default_rng(12345)  # the same masks every epoch
+    idx = np.arange(len(val.target))
+    x, target, valid = make_inputs(val, idx, keep, cfg, grid, rng)
+    mean, logvar = model(x)
+    err = ((mean - target) ** 2 * valid).sum() / valid.sum()
+    return {"val_nll": float(gaussian_nll(mean, logvar, target, valid)), "val_rmse": float(err.sqrt())}
+
+
+def _config_doc(cfg: TrainConfig) -> dict[str, Any]:
+    return asdict(cfg)
+
+
+def _read_log(path: Path) -> list[dict[str, Any]]:
+    if not path.is_file():
+        return []
+    with path.open(newline="") as f:
+        return [dict(r) for r in csv.DictReader(f)]
+
+
+def _write_log(path: Path, rows: list[dict[str, Any]]) -> None:
+    keys: list[str] = []
+    for r in rows:
+        keys += [k for k in r if k not in keys]
+    with atomic_open(path, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=keys)
+        writer.writeheader()
+        writer.writerows(rows)
+
+
+def save_model(model: BayesianUNet, path: Path, eta: float, cfg: TrainConfig, stats: dict[str, Any]) -> None:
+    """Weights, architecture, η and the training statistics in one file (atomically)."""
+    buffer = io.BytesIO()
+    torch.save(
+        {
+            "state_dict": model.state_dict(),
+            "unet": asdict(cfg.unet),
+            "eta": eta,
+            "samples": cfg.eval_samples,
+            "stats": stats,
+            "train_config": _config_doc(cfg),
+        },
+        buffer,
+    )
+    with atomic_open(path, "wb") as f:
+        f.write(buffer.getvalue())
