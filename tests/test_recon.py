@@ -139,3 +139,38 @@ def test_training_writes_the_agent_and_resumes(tmp_path):
     assert belief.mean.shape == (2, 25, 25) and belief.eta == pytest.approx(stats["eta"])
     with pytest.raises(FileNotFoundError, match="uram-sim train recon"):
         make_reconstructor("bayes_unet", model_path=tmp_path / "none.pt")
+
+
+def test_offline_benchmark_writes_its_tables(tmp_path, capsys):
+    from uram_sim.bench.recon_offline import belief_metrics
+    from uram_sim.cli import main
+
+    truth = np.random.default_rng(0).random((2, 5, 5))
+    valid = np.ones((2, 5, 5), bool)
+    perfect = belief_metrics(truth, np.full_like(truth, 1e-4), truth, valid)
+    assert perfect["rmse"] == 0 and perfect["coverage90"] == 1.0
+    rng = np.random.default_rng(1)
+    sigma = 0.05
+    noisy = belief_metrics(truth + rng.normal(0, sigma, truth.shape), np.full_like(truth, sigma**2), truth, valid)
+    assert noisy["rmse_db"] == pytest.approx(150 * noisy["rmse"])
+    assert (
+        main(
+            [
+                "bench",
+                "recon",
+                "--dataset",
+                "fixture",
+                "--reconstructors",
+                "idw",
+                "--max-maps",
+                "2",
+                "--out-dir",
+                str(tmp_path),
+            ]
+        )
+        == 0
+    )
+    names = {p.name for p in tmp_path.iterdir()}
+    assert names == {"rows.csv", "summary.csv", "summary.md", "rmse_vs_sampling.png"}
+    table = (tmp_path / "summary.md").read_text()
+    assert table.count("| idw |") == 21  # 3 geometry shares × (4 i.i.d. + 3 flight masks)

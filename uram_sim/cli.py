@@ -303,6 +303,27 @@ def cmd_train_recon(args: argparse.Namespace) -> None:
     )
 
 
+def cmd_bench_recon(args: argparse.Namespace) -> None:
+    from uram_sim.bench.recon_offline import (
+        OfflineBenchConfig,
+        markdown_table,
+        run_offline_benchmark,
+        summarize,
+        write_outputs,
+    )
+
+    cfg = OfflineBenchConfig(
+        dataset=args.dataset,
+        reconstructors=tuple(args.reconstructors.split(",")),
+        max_maps=args.max_maps,
+        seed=args.seed,
+    )
+    rows = run_offline_benchmark(cfg)
+    print(markdown_table(summarize(rows)))
+    for path in write_outputs(rows, args.out_dir):
+        print(f"wrote {path}")
+
+
 def cmd_demo(args: argparse.Namespace) -> None:
     from uram_sim.mapping.heightmap import HeightMapFusion
     from uram_sim.sim.flight import DroneSim
@@ -425,6 +446,14 @@ def build_parser() -> argparse.ArgumentParser:
     brad.add_argument("--tx", type=int, default=25, help="transmitters")
     brad.add_argument("--json-out")
     brad.set_defaults(func=cmd_bench_radio)
+
+    brec = bench.add_parser("recon", help="offline reconstruction benchmark on the test split")
+    brec.add_argument("--dataset", default="uram-150")
+    brec.add_argument("--reconstructors", default="bayes_unet,gp,idw", help="comma-separated registered names")
+    brec.add_argument("--max-maps", type=int, help="use at most this many test fields")
+    brec.add_argument("--seed", type=int, default=0)
+    brec.add_argument("--out-dir", default="bench-recon")
+    brec.set_defaults(func=cmd_bench_recon)
 
     dataset = verbs.add_parser("dataset", help="build, describe and check radio-map datasets").add_subparsers(
         dest="dataset_verb", required=True

@@ -1,0 +1,221 @@
+"""The offline reconstruction benchmark (``../shared/BENCHMARK.md``, "Offline reconstruction benchmark").
+
+Every test-split field (the RL and evaluation scenes, every transmitter built) is observed
+through each radio mask — i.i.d. at 0.5, 1, 2, 5 % of the valid cells, and flight-shaped
+(random polylines of 1, 2, 4 km flown at 10 Hz and 10 m/s) — with 2 dB scanner noise, and
+with 0, 50 or 100 % of the height map visible (block-wise, as in training). For each
+reconstructor and setting the benchmark records RMSE over the valid cells of all layers
+(normalised and dB; no-ray cells count at the 150 dB clip) and per layer, calibration
+(coverage of the 50 / 90 / 95 % Gaussian intervals of mean ± √U, expected calibration
+error over 10 levels, Spearman correlation of U with the squared error) and the latency
+of one belief update.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import time
+from collections import defaultdict
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from scipy import stats as sps
+
+from uram_sim.fileio import atomic_write_bytes, atomic_write_text
+from uram_sim.radio.field import CLIP_DB
+from uram_sim.recon.belief import Observation
+from uram_sim.recon.masks import block_geometry_mask, iid_radio_mask, trajectory_radio_mask
+from uram_sim.recon.registry import make_reconstructor
+from uram_sim.recon.train import load_maps
+
+Z = {0.5: 0.6744897501960817, 0.9: 1.6448536269514722, 0.95: 1.959963984540054}
+ECE_LEVELS = np.linspace(0.05, 0.95, 10)
+
+
+@dataclass(frozen=True)
+class OfflineBenchConfig:
+    """Settings of ``uram-sim bench recon``.
+
+    Attributes:
+        dataset: Dataset name or folder.
+        reconstructors: Registered names to compare.
+        iid_fractions: Shares of valid cells observed i.i.d.
+        trajectory_km: Lengths of the flight-shaped masks [km].
+        geometry_visible: Shares of the height map visible.
+        noise_db: Scanner noise on observed values [dB].
+        max_maps: Use at most this many test fields (``None``: all).
+        seed: Seed of the masks.
+    """
+
+    dataset: str = "uram-150"
+    reconstructors: tuple[str, ...] = ("bayes_unet", "gp", "idw")
+    iid_fractions: tuple[float, ...] = (0.005, 0.01, 0.02, 0.05)
+    trajectory_km: tuple[float, ...] = (1.0, 2.0, 4.0)
+    geometry_visible: tuple[float, ...] = (0.0, 0.5, 1.0)
+    noise_db: float = 2.0
+    max_maps: int | None = None
+    seed: int = 0
+
+
+def belief_metrics(mean: np.ndarray, uncertainty: np.ndarray, truth: np.ndarray, valid: np.ndarray) -> dict[str, float]:
+    """RMSE (normalised, dB, per layer) and calibration of one belief against the truth."""
+    err = (mean - truth)[valid]
+    u = np.maximum(uncertainty[valid], 1e-12)
+    rmse = float(np.sqrt(np.mean(err**2)))
+    z = np.abs(err) / np.sqrt(u)
+    coverage = {level: float(np.mean(z <= zc)) for level, zc in Z.items()}
+    nominal = ECE_LEVELS
+    observed = np.array([np.mean(z <= sps.norm.ppf(0.5 + c / 2)) for c in nominal])
+    rho = sps.spearmanr(u, err**2).statistic if len(err) > 2 else np.nan
+    out = {
+        "rmse": rmse,
+        "rmse_db": rmse * CLIP_DB,
+        "coverage50": coverage[0.5],
+        "coverage90": coverage[0.9],
+        "coverage95": coverage[0.95],
+        "ece": float(np.mean(np.abs(observed - nominal))),
+        "spearman": float(rho),
+    }
+    for k in range(truth.shape[0]):
+        e = (mean[k] - truth[k])[valid[k]]
+        out[f"rmse_layer{k}"] = float(np.sqrt(np.mean(e**2))) if e.size else float("nan")
+    return out
+
+
+def _settings(cfg: OfflineBenchConfig) -> list[tuple[str, float, float]]:
+    out = []
+    for g in cfg.geometry_visible:
+        out += [("iid", f, g) for f in cfg.iid_fractions]
+        out += [("trajectory", km, g) for km in cfg.trajectory_km]
+    return out
+
+
+def run_offline_benchmark(cfg: OfflineBenchConfig, progress: Callable[[str], None] = print) -> list[dict[str, Any]]:
+    """One row per (field, setting, reconstructor)."""
+    maps, grid = load_maps(cfg.dataset, splits=("rl", "eval"))
+    n = len(maps.target) if cfg.max_maps is None else min(cfg.max_maps, len(maps.target))
+    recs = {name: make_reconstructor(name) for name in cfg.reconstructors}
+    rows = []
+    rng = np.random.default_rng(cfg.seed)
+    for i in range(n):
+        truth, valid, height = maps.target[i], maps.valid[i], maps.height[i]
+        for kind, amount, geo_share in _settings(cfg):
+            if kind == "iid":
+                mask = iid_radio_mask(valid, amount, rng)
+            else:
+                mask = trajectory_radio_mask(valid, grid, 1.0, rng, max_length_m=amount * 1000.0)
+            values = np.clip(truth + rng.normal(0, cfg.noise_db / CLIP_DB, truth.shape), 0, 1)
+            geo = (
+                block_geometry_mask(grid.shape, 5, geo_share, rng)
+                if 0 < geo_share < 1
+                else np.full(grid.shape, geo_share >= 1)
+            )
+            obs = Observation(
+                grid,
+                np.where(mask, values, 0).astype(np.float32),
+                mask.astype(np.int32),
+                np.where(geo, height, 0).astype(np.float32),
+                geo,
+            )
+            for name, rec in recs.items():
+                t0 = time.perf_counter()
+                belief = rec.reconstruct(obs)
+                latency = time.perf_counter() - t0
+                m = belief_metrics(belief.mean, belief.uncertainty, truth, valid)
+                rows.append(
+                    {
+                        "map": i,
+                        "scene": maps.scene[i],
+                        "mask": kind,
+                        "amount": amount,
+                        "geometry_visible": geo_share,
+                        "reconstructor": name,
+                        "observed_cells": int(mask.sum()),
+                        "latency_ms": latency * 1e3,
+                        **m,
+                    }
+                )
+        progress(f"offline benchmark: field {i + 1}/{n}")
+    return rows
+
+
+def summarize(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Means per (reconstructor, mask, amount, geometry)."""
+    groups: dict[tuple, list[dict[str, Any]]] = defaultdict(list)
+    for r in rows:
+        groups[(r["reconstructor"], r["mask"], r["amount"], r["geometry_visible"])].append(r)
+    keys = ("rmse", "rmse_db", "coverage50", "coverage90", "coverage95", "ece", "spearman", "latency_ms")
+    out = []
+    for (rec, mask, amount, geo), rs in sorted(groups.items()):
+        out.append(
+            {
+                "reconstructor": rec,
+                "mask": mask,
+                "amount": amount,
+                "geometry_visible": geo,
+                "fields": len(rs),
+                **{k: float(np.nanmean([r[k] for r in rs])) for k in keys},
+            }
+        )
+    return out
+
+
+def markdown_table(summary: Sequence[dict[str, Any]]) -> str:
+    lines = [
+        "| reconstructor | mask | amount | geometry | RMSE | RMSE dB | cov 50 | cov 90 | cov 95 | ECE | Spearman "
+        "| ms |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for s in summary:
+        amount = f"{100 * s['amount']:g} %" if s["mask"] == "iid" else f"{s['amount']:g} km"
+        lines.append(
+            f"| {s['reconstructor']} | {s['mask']} | {amount} | {100 * s['geometry_visible']:.0f} % | "
+            f"{s['rmse']:.4f} | {s['rmse_db']:.2f} | {s['coverage50']:.3f} | {s['coverage90']:.3f} | "
+            f"{s['coverage95']:.3f} | {s['ece']:.3f} | {s['spearman']:.3f} | {s['latency_ms']:.1f} |"
+        )
+    return "\n".join(lines)
+
+
+def write_outputs(rows: Sequence[dict[str, Any]], out_dir: str | Path) -> list[Path]:
+    """``rows.csv``, ``summary.csv``, ``summary.md`` and ``rmse_vs_sampling.png`` (atomically)."""
+    out = Path(out_dir)
+    summary = summarize(rows)
+    paths = []
+    for name, data in (("rows.csv", rows), ("summary.csv", summary)):
+        buffer = io.StringIO()
+        writer = csv.DictWriter(buffer, fieldnames=list(data[0]) if data else [])
+        writer.writeheader()
+        writer.writerows(data)
+        atomic_write_text(out / name, buffer.getvalue())
+        paths.append(out / name)
+    atomic_write_text(out / "summary.md", markdown_table(summary) + "\n")
+    paths.append(out / "summary.md")
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for rec in sorted({s["reconstructor"] for s in summary}):
+        pts = sorted(
+            (s["amount"], s["rmse"])
+            for s in summary
+            if s["reconstructor"] == rec and s["mask"] == "iid" and s["geometry_visible"] == 1.0
+        )
+        if pts:
+            ax.plot([100 * a for a, _ in pts], [r for _, r in pts], marker="o", label=rec)
+    ax.set_xlabel("observed cells (i.i.d.) [%]")
+    ax.set_ylabel("RMSE (normalised)")
+    ax.set_title("Offline reconstruction, full geometry")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=120, bbox_inches="tight")
+    plt.close(fig)
+    atomic_write_bytes(out / "rmse_vs_sampling.png", buffer.getvalue())
+    paths.append(out / "rmse_vs_sampling.png")
+    return paths
