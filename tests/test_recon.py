@@ -174,3 +174,18 @@ def test_offline_benchmark_writes_its_tables(tmp_path, capsys):
     assert names == {"rows.csv", "summary.csv", "summary.md", "rmse_vs_sampling.png"}
     table = (tmp_path / "summary.md").read_text()
     assert table.count("| idw |") == 21  # 3 geometry shares × (4 i.i.d. + 3 flight masks)
+
+
+def test_gp_dkl_pretrains_and_conditions_on_samples(tmp_path, fixture_maps):
+    from uram_sim.recon.gp_dkl import DKLConfig, pretrain_gp_dkl, save_gp_dkl
+
+    model = pretrain_gp_dkl(fixture_maps, GRID, DKLConfig(steps=30, cells_per_map=150))
+    path = tmp_path / "gp_dkl.pt"
+    save_gp_dkl(model, path)
+    rec = make_reconstructor("gp_dkl", model_path=path)
+    target, valid = fixture_maps.target[0], fixture_maps.valid[0]
+    obs = _observation(target, valid, 0.05)
+    belief = rec.reconstruct(obs)
+    err = np.sqrt(np.mean((belief.mean - target)[valid] ** 2))
+    assert err < np.sqrt(np.mean((target[valid] - target[valid].mean()) ** 2))
+    assert belief.epistemic_var[obs.radio_observed].mean() < belief.epistemic_var[~obs.radio_observed & valid].mean()

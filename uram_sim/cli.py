@@ -324,6 +324,18 @@ def cmd_bench_recon(args: argparse.Namespace) -> None:
         print(f"wrote {path}")
 
 
+def cmd_train_gp_dkl(args: argparse.Namespace) -> None:
+    from uram_sim.recon.gp_dkl import DKLConfig, pretrain_gp_dkl, save_gp_dkl
+    from uram_sim.recon.train import load_maps
+
+    maps, grid = load_maps(args.dataset)
+    model = pretrain_gp_dkl(maps, grid, DKLConfig(steps=args.steps, seed=args.seed), progress=True)
+    out = Path(args.out_dir) / "model.pt"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    save_gp_dkl(model, out, {"dataset": args.dataset, "train_maps": len(maps.target), "steps": args.steps})
+    print(f"wrote {out}")
+
+
 def cmd_demo(args: argparse.Namespace) -> None:
     from uram_sim.mapping.heightmap import HeightMapFusion
     from uram_sim.sim.flight import DroneSim
@@ -488,6 +500,13 @@ def build_parser() -> argparse.ArgumentParser:
     trec.add_argument("--seed", type=int, default=0)
     trec.add_argument("--restart", action="store_true", help="ignore an existing checkpoint")
     trec.set_defaults(func=cmd_train_recon)
+
+    tdkl = train.add_parser("gp-dkl", help="pretrain the GP-DKL feature extractor and kernel on the training maps")
+    tdkl.add_argument("--dataset", default="uram-150")
+    tdkl.add_argument("--out-dir", default="agents/gp_dkl")
+    tdkl.add_argument("--steps", type=int, default=600)
+    tdkl.add_argument("--seed", type=int, default=0)
+    tdkl.set_defaults(func=cmd_train_gp_dkl)
 
     demo = verbs.add_parser("demo", help="the main job on the embedded default")
     demo.add_argument("--out-dir", default="demo-output")

@@ -1,0 +1,223 @@
+"""GP-DKL: deep kernel learning (Wilson et al., 2016) with a feature extractor pretrained on
+the training scenes, and an exact GP conditioned on each episode's samples.
+
+The kernel is a Matérn-5/2 on ``[φ(cell), x, y, z]``: φ is a small CNN over the visible
+height map (and its mask) sampled at the cell, so two cells are alike when their
+surroundings are; the raw coordinates keep the smooth distance decay. Pretraining
+maximises the GP marginal likelihood of random subsets of cells of training maps (the
+feature extractor, the kernel and the noise are shared across maps; the constant mean
+is each map's sample mean). At inference only the episode's observed cells condition
+the GP; the hyperparameters stay as pretrained.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from uram_sim.fileio import atomic_open
+from uram_sim.recon.belief import HEIGHT_SCALE_M, Belief, Observation
+from uram_sim.recon.registry import register_reconstructor
+
+DEFAULT_MODEL = Path(__file__).resolve().parents[2] / "agents" / "gp_dkl" / "model.pt"
+
+
+@dataclass(frozen=True)
+class DKLConfig:
+    """Settings of GP-DKL.
+
+    Attributes:
+        features: Size of φ.
+        width: Channels of the feature CNN.
+        cells_per_map: Cells drawn per map per pretraining step.
+        steps: Pretraining steps.
+        learning_rate: Adam step size.
+        seed: Seed of the cell draws and the initialisation.
+    """
+
+    features: int = 4
+    width: int = 16
+    cells_per_map: int = 400
+    steps: int = 600
+    learning_rate: float = 0.01
+    seed: int = 0
+
+
+class FeatureCNN(nn.Module):
+    """Height map and its mask ``(B, 2, H, W)`` → per-cell features ``(B, F, H, W)`` in [−1, 1]."""
+
+    def __init__(self, features: int, width: int) -> None:
+        super().__init__()
+        self.net = nn.Sequential(
+            nn.Conv2d(2, width, 5, padding=2),
+            nn.ReLU(),
+            nn.Conv2d(width, width, 5, padding=4, dilation=2),
+            nn.ReLU(),
+            nn.Conv2d(width, width, 5, padding=8, dilation=4),
+            nn.ReLU(),
+            nn.Conv2d(width, features, 1),
+            nn.Tanh(),
+        )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net(x)
+
+
+class DeepKernel(nn.Module):
+    """k(a, b) = s² · Matérn-5/2(‖(a − b) / ℓ‖) on ``[φ, x, y, z]`` inputs, plus a noise variance."""
+
+    def __init__(self, features: int) -> None:
+        super().__init__()
+        self.log_lengthscale = nn.Parameter(torch.zeros(features + 3) + math.log(0.5))
+        self.log_outputscale = nn.Parameter(torch.tensor(math.log(0.02)))
+        self.log_noise = nn.Parameter(torch.tensor(math.log(1e-3)))
+
+    def forward(self, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+        ls = self.log_lengthscale.exp()
+        d = torch.cdist(a / ls, b / ls).clamp_min(1e-9)
+        r = math.sqrt(5.0) * d
+        return self.log_outputscale.exp() * (1 + r + r * r / 3) * torch.exp(-r)
+
+    @property
+    def noise(self) -> torch.Tensor:
+        return self.log_noise.exp() + 1e-6
+
+
+def _inputs(
+    feature_map: torch.Tensor,
+    layer: torch.Tensor,
+    row: torch.Tensor,
+    col: torch.Tensor,
+    heights: torch.Tensor,
+    cell_m: float,
+    shape: tuple[int, int],
+) -> torch.Tensor:
+    """``[φ, x/200 m, y/200 m, z/50 m]`` of cells (``feature_map`` is ``(F, H, W)``)."""
+    phi = feature_map[:, row, col].T
+    x = (col.to(phi.dtype) + 0.5) * cell_m / 200.0
+    y = (row.to(phi.dtype) + 0.5) * cell_m / 200.0
+    z = heights[layer] / 50.0
+    return torch.cat([phi, x[:, None], y[:, None], z[:, None]], dim=1)
+
+
+class GPDKL(nn.Module):
+    """Feature CNN + deep kernel; conditions an exact GP on observed cells."""
+
+    def __init__(self, config: DKLConfig | None = None) -> None:
+        super().__init__()
+        self.config = cfg = config or DKLConfig()
+        self.cnn = FeatureCNN(cfg.features, cfg.width)
+        self.kernel = DeepKernel(cfg.features)
+
+    def features(self, height_m: np.ndarray, height_observed: np.ndarray) -> torch.Tensor:
+        x = torch.from_numpy(np.stack([height_m / HEIGHT_SCALE_M, height_observed.astype(np.float32)])[None]).float()
+        return self.cnn(x)[0]
+
+    def posterior(
+        self, train_x: torch.Tensor, train_y: torch.Tensor, test_x: torch.Tensor, mean: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Exact GP posterior mean and latent variance at ``test_x``."""
+        k_tt = self.kernel(train_x, train_x) + self.kernel.noise * torch.eye(len(train_x), dtype=train_x.dtype)
+        chol = torch.linalg.cholesky(k_tt)
+        k_ts = self.kernel(train_x, test_x)
+        alpha = torch.cholesky_solve((train_y - mean)[:, None], chol)
+        v = torch.linalg.solve_triangular(chol, k_ts, upper=False)
+        post_mean = mean + (k_ts.T @ alpha)[:, 0]
+        post_var = (self.kernel.log_outputscale.exp() - (v * v).sum(0)).clamp_min(1e-8)
+        return post_mean, post_var
+
+    def log_marginal(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        k = self.kernel(x, x) + self.kernel.noise * torch.eye(len(x), dtype=x.dtype)
+        chol = torch.linalg.cholesky(k)
+        r = (y - y.mean())[:, None]
+        alpha = torch.cholesky_solve(r, chol)
+        return -0.5 * (r * alpha).sum() - torch.log(torch.diagonal(chol)).sum() - 0.5 * len(x) * math.log(2 * math.pi)
+
+
+def pretrain_gp_dkl(maps: Any, grid: Any, config: DKLConfig | None = None, progress: bool = False) -> GPDKL:
+    """Fit the feature CNN, length scales, signal and noise variance on training maps."""
+    cfg = config or DKLConfig()
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    model = GPDKL(cfg)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.learning_rate)
+    heights = torch.tensor(grid.layer_heights_m, dtype=torch.float32)
+    for step in range(cfg.steps):
+        i = int(rng.integers(len(maps.target)))
+        geo_share = rng.uniform(0, 1)
+        geo = rng.random(grid.shape) < geo_share  # what the camera saw, cell by cell
+        phi = model.features(np.where(geo, maps.height[i], 0.0), geo)
+        layer, row, col = np.nonzero(maps.valid[i])
+        pick = rng.choice(len(layer), size=min(cfg.cells_per_map, len(layer)), replace=False)
+        lt, rt, ct = (torch.from_numpy(a[pick]) for a in (layer, row, col))
+        x = _inputs(phi, lt, rt, ct, heights, grid.cell_m, grid.shape)
+        y = torch.from_numpy(maps.target[i][layer[pick], row[pick], col[pick]]).float()
+        loss = -model.log_marginal(x, y) / len(y)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        if progress and step % 100 == 0:
+            print(f"gp-dkl pretraining step {step}: -log p / n = {loss.item():.4f}")
+    return model
+
+
+def save_gp_dkl(model: GPDKL, path: str | Path, stats: dict[str, Any] | None = None) -> None:
+    buffer = io.BytesIO()
+    torch.save({"state_dict": model.state_dict(), "config": asdict(model.config), "stats": stats or {}}, buffer)
+    with atomic_open(path, "wb") as f:
+        f.write(buffer.getvalue())
+
+
+@register_reconstructor("gp_dkl")
+class GPDKLReconstructor:
+    """GP-DKL conditioned on the episode's observed cells.
+
+    Args:
+        model_path: A ``model.pt`` written by :func:`save_gp_dkl`.
+        max_points: Observed cells beyond this are subsampled.
+    """
+
+    name = "gp_dkl"
+
+    def __init__(self, model_path: str | Path = DEFAULT_MODEL, max_points: int = 3000) -> None:
+        p = Path(model_path)
+        if not p.is_file():
+            raise FileNotFoundError(f"{p}: no pretrained GP-DKL; pretrain it with `uram-sim train gp-dkl`")
+        record = torch.load(p, weights_only=False, map_location="cpu")
+        self.model = GPDKL(DKLConfig(**record["config"]))
+        self.model.load_state_dict(record["state_dict"])
+        self.model.eval()
+        self.max_points = max_points
+
+    @torch.no_grad()
+    def reconstruct(self, observation: Observation) -> Belief:
+        g = observation.grid
+        heights = torch.tensor(g.layer_heights_m, dtype=torch.float32)
+        phi = self.model.features(observation.height_m, observation.height_observed)
+        shape = observation.radio.shape
+        layer, row, col = np.nonzero(observation.radio_observed)
+        if len(layer) < 2:
+            return Belief(
+                np.full(shape, 0.5, np.float32), np.full(shape, 1 / 12, np.float32), np.zeros(shape, np.float32)
+            )
+        if len(layer) > self.max_points:
+            keep = np.random.default_rng(0).choice(len(layer), self.max_points, replace=False)
+            layer, row, col = layer[keep], row[keep], col[keep]
+        y = torch.from_numpy(observation.radio[layer, row, col]).float()
+        train_x = _inputs(phi, *(torch.from_numpy(a) for a in (layer, row, col)), heights, g.cell_m, g.shape)
+        all_l, all_r, all_c = (torch.from_numpy(a.ravel()) for a in np.indices(shape))
+        test_x = _inputs(phi, all_l, all_r, all_c, heights, g.cell_m, g.shape)
+        mean, var = self.model.posterior(train_x.double(), y.double(), test_x.double(), y.double().mean())
+        noise = float(self.model.kernel.noise)
+        return Belief(
+            mean.numpy().reshape(shape).astype(np.float32),
+            var.numpy().reshape(shape).astype(np.float32),
+            np.full(shape, noise, np.float32),
+        )
