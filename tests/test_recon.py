@@ -189,3 +189,26 @@ def test_gp_dkl_pretrains_and_conditions_on_samples(tmp_path, fixture_maps):
     err = np.sqrt(np.mean((belief.mean - target)[valid] ** 2))
     assert err < np.sqrt(np.mean((target[valid] - target[valid].mean()) ** 2))
     assert belief.epistemic_var[obs.radio_observed].mean() < belief.epistemic_var[~obs.radio_observed & valid].mean()
+
+
+@pytest.mark.parametrize("loss", ["reference", "nll"])
+def test_spectrum_surveying_trains_and_reconstructs(tmp_path, fixture_maps, loss):
+    from uram_sim.recon.spectrum_surveying import (
+        SpectrumSurveyingNet,
+        SSConfig,
+        save_spectrum_surveying,
+        train_spectrum_surveying,
+    )
+
+    net = SpectrumSurveyingNet(SSConfig(layers=2, width=4))
+    mean, std = net(torch.rand(2, 4, 25, 25))
+    assert mean.shape == std.shape == (2, 2, 25, 25) and (std > 0).all()
+    assert not any("skip" in n for n, _ in net.named_modules())
+    cfg = SSConfig(layers=2, width=4, loss=loss, stages=((0.5, 2), (0.0, 1), (1.0, 1)), batch_size=4)
+    net, log = train_spectrum_surveying(fixture_maps, GRID, cfg, train_cfg=TrainConfig(batch_size=4))
+    assert len(log) == 4 and np.isfinite([r["loss"] for r in log]).all()
+    save_spectrum_surveying(net, tmp_path / "ss.pt")
+    belief = make_reconstructor("spectrum_surveying", model_path=tmp_path / "ss.pt").reconstruct(
+        _observation(fixture_maps.target[0], fixture_maps.valid[0], 0.05)
+    )
+    assert belief.mean.shape == (2, 25, 25) and (belief.uncertainty > 0).all()

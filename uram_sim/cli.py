@@ -336,6 +336,19 @@ def cmd_train_gp_dkl(args: argparse.Namespace) -> None:
     print(f"wrote {out}")
 
 
+def cmd_train_spectrum_surveying(args: argparse.Namespace) -> None:
+    from uram_sim.recon.spectrum_surveying import SSConfig, save_spectrum_surveying, train_spectrum_surveying
+    from uram_sim.recon.train import load_maps
+
+    maps, grid = load_maps(args.dataset)
+    cfg = SSConfig(layers=maps.target.shape[1], loss=args.loss, width=args.width)
+    net, log = train_spectrum_surveying(maps, grid, cfg, seed=args.seed, progress=True)
+    out = Path(args.out_dir) / "model.pt"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    save_spectrum_surveying(net, out, {"dataset": args.dataset, "train_maps": len(maps.target), "log": log})
+    print(f"wrote {out}")
+
+
 def cmd_demo(args: argparse.Namespace) -> None:
     from uram_sim.mapping.heightmap import HeightMapFusion
     from uram_sim.sim.flight import DroneSim
@@ -507,6 +520,14 @@ def build_parser() -> argparse.ArgumentParser:
     tdkl.add_argument("--steps", type=int, default=600)
     tdkl.add_argument("--seed", type=int, default=0)
     tdkl.set_defaults(func=cmd_train_gp_dkl)
+
+    tss = train.add_parser("spectrum-surveying", help="train the Spectrum Surveying baseline on the training maps")
+    tss.add_argument("--dataset", default="uram-150")
+    tss.add_argument("--out-dir", default="agents/spectrum_surveying")
+    tss.add_argument("--loss", choices=("reference", "nll"), default="reference")
+    tss.add_argument("--width", type=int, default=24)
+    tss.add_argument("--seed", type=int, default=0)
+    tss.set_defaults(func=cmd_train_spectrum_surveying)
 
     demo = verbs.add_parser("demo", help="the main job on the embedded default")
     demo.add_argument("--out-dir", default="demo-output")

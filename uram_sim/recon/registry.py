@@ -65,4 +65,4 @@ def make_reconstructor(name: str, **kwargs: Any) -> Reconstructor:
 
 def _load_builtins() -> None:
     # importing the modules registers them; kept lazy so that torch loads only when needed
-    from uram_sim.recon import baselines, bayes_unet, gp_dkl  # noqa: F401
+    from uram_sim.recon import baselines, bayes_unet, gp_dkl, spectrum_surveying  # noqa: F401

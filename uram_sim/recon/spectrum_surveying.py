@@ -1,0 +1,247 @@
+"""Spectrum Surveying (Shrestha, Romero & Chepuri, 2023): the baseline the paper compares with.
+
+As in the authors' reference implementation (their ``SkipConvNnArch20``): two separate
+fully convolutional branches with the same shape, one for the mean and one for the
+standard deviation, each an encoder of stride-1 convolutions and 2× max-pooling and a
+decoder of 2× up-sampling and convolutions, leaky-ReLU activations, **no skip
+connections**; the σ branch sees the input and the predicted mean; σ = exp(·). The input
+per layer is the sampled map and a combined mask (1 sampled, 0 unsampled, −1 a known
+building). The authors' deployed loss is a weighted squared error for μ and
+``(|y − μ| − σ)²`` for σ (weights ``sample_scaling`` on sampled cells, ``1 −
+sample_scaling`` elsewhere, 0 in buildings), trained in stages of α (0: μ only, 1: σ
+only); ``loss="nll"`` trains both branches with the Gaussian NLL instead. Widths are
+scaled to this CPU (128…1024 channels in the reference; ``width`` … ``8·width`` here).
+"""
+
+from __future__ import annotations
+
+import io
+import math
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from uram_sim.fileio import atomic_open
+from uram_sim.recon.belief import HEIGHT_SCALE_M, Belief, Observation
+from uram_sim.recon.registry import register_reconstructor
+
+DEFAULT_MODEL = Path(__file__).resolve().parents[2] / "agents" / "spectrum_surveying" / "model.pt"
+
+
+@dataclass(frozen=True)
+class SSConfig:
+    """Architecture and training settings.
+
+    Attributes:
+        layers: Altitude layers (channels).
+        width: Channels of the first stage (the reference uses 128).
+        loss: ``"reference"`` (the authors' staged loss) or ``"nll"``.
+        sample_scaling: Weight of sampled cells in the reference loss.
+        stages: ``(α, epochs)`` per training stage for the reference loss.
+        learning_rate: Adam step size.
+        batch_size: Maps per minibatch.
+    """
+
+    layers: int = 4
+    width: int = 24
+    loss: str = "reference"
+    sample_scaling: float = 0.7
+    stages: tuple[tuple[float, int], ...] = ((0.5, 20), (0.0, 10), (1.0, 10))
+    learning_rate: float = 1e-3
+    batch_size: int = 64
+
+
+def _branch(c_in: int, w: int) -> tuple[nn.ModuleDict, list, list]:
+    def conv(a: int, b: int, k: int) -> nn.Conv2d:
+        return nn.Conv2d(a, b, k, padding="same")
+
+    enc = [
+        conv(c_in, w, 4),
+        conv(w, w, 3),
+        conv(w, w, 3),
+        "pool",
+        conv(w, 2 * w, 4),
+        conv(2 * w, 2 * w, 4),
+        conv(2 * w, 2 * w, 4),
+        "pool",
+        conv(2 * w, 4 * w, 4),
+        conv(4 * w, 4 * w, 4),
+        conv(4 * w, 4 * w, 4),
+        "pool",
+        conv(4 * w, 8 * w, 4),
+    ]
+    dec = [
+        conv(8 * w, 8 * w, 4),
+        "up",
+        conv(8 * w, 4 * w, 4),
+        conv(4 * w, 4 * w, 4),
+        conv(4 * w, 4 * w, 4),
+        "up",
+        conv(4 * w, 2 * w, 4),
+        conv(2 * w, 2 * w, 4),
+        conv(2 * w, 2 * w, 4),
+        "up",
+        conv(2 * w, w, 4),
+        conv(w, w, 4),
+        conv(w, w, 4),
+    ]
+    return (
+        nn.ModuleDict(
+            {"enc": nn.ModuleList(m for m in enc if m != "pool"), "dec": nn.ModuleList(m for m in dec if m != "up")}
+        ),
+        enc,
+        dec,
+    )
+
+
+class SpectrumSurveyingNet(nn.Module):
+    """``(B, 2L, H, W)`` → mean ``(B, L, H, W)`` and standard deviation ``(B, L, H, W)``."""
+
+    def __init__(self, config: SSConfig | None = None) -> None:
+        super().__init__()
+        self.config = cfg = config or SSConfig()
+        w, L = cfg.width, cfg.layers
+        self.mean_branch, self._enc_plan, self._dec_plan = _branch(2 * L, w)
+        self.std_branch, _, _ = _branch(3 * L, w)
+        self.mean_out = nn.Conv2d(w, L, 4, padding="same")
+        self.std_out = nn.Conv2d(w, L, 4, padding="same")
+
+    def _run(self, branch: nn.ModuleDict, x: torch.Tensor) -> torch.Tensor:
+        size = x.shape[-2:]
+        sizes = []
+        convs = iter(branch["enc"])
+        for step in self._enc_plan:
+            if step == "pool":
+                sizes.append(x.shape[-2:])
+                x = F.max_pool2d(x, 2, ceil_mode=True)
+            else:
+                x = F.leaky_relu(next(convs)(x), 0.2)
+        convs = iter(branch["dec"])
+        for step in self._dec_plan:
+            if step == "up":
+                x = F.interpolate(x, size=sizes.pop(), mode="nearest")
+            else:
+                x = F.leaky_relu(next(convs)(x), 0.2)
+        assert x.shape[-2:] == size
+        return x
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        mean = self.mean_out(self._run(self.mean_branch, x))
+        std = torch.exp(self.std_out(self._run(self.std_branch, torch.cat([x, mean], dim=1))).clamp(-8, 2))
+        return mean, std
+
+
+def ss_inputs(x_ours: torch.Tensor, height_layers: torch.Tensor) -> torch.Tensor:
+    """Our network input (radio, radio mask, height/100, height mask) → the reference's
+    (sampled map, combined mask with −1 where a building is known at the layer's height)."""
+    L = height_layers.numel()
+    radio, mask = x_ours[:, :L], x_ours[:, L : 2 * L]
+    height, seen = x_ours[:, 2 * L : 2 * L + 1] * HEIGHT_SCALE_M, x_ours[:, 2 * L + 1 : 2 * L + 2]
+    building = (seen > 0) & (height >= height_layers.view(1, L, 1, 1))
+    return torch.cat([radio, mask - building.float()], dim=1)
+
+
+def reference_loss(
+    mean: torch.Tensor,
+    std: torch.Tensor,
+    target: torch.Tensor,
+    mask: torch.Tensor,
+    valid: torch.Tensor,
+    alpha: float,
+    sample_scaling: float,
+) -> torch.Tensor:
+    w = torch.where(mask > 0, sample_scaling, 1 - sample_scaling) * valid
+    norm = w.sum().clamp_min(1)
+    loss_mean = (w * (target - mean) ** 2).sum() / norm
+    loss_sigma = (w * ((target - mean).abs().detach() - std) ** 2).sum() / norm
+    return alpha * loss_sigma + (1 - alpha) * loss_mean
+
+
+def train_spectrum_surveying(
+    maps: Any, grid: Any, config: SSConfig | None = None, train_cfg: Any = None, seed: int = 0, progress: bool = False
+) -> tuple[SpectrumSurveyingNet, list[dict[str, float]]]:
+    """Train on the maps with the same masks as the Bayesian UNet (``train_cfg``: a TrainConfig)."""
+    from uram_sim.recon.train import TrainConfig, make_inputs
+    from uram_sim.recon.unet import gaussian_nll
+
+    cfg = config or SSConfig(layers=maps.target.shape[1])
+    tcfg = train_cfg or TrainConfig()
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    net = SpectrumSurveyingNet(cfg)
+    heights = torch.tensor(grid.layer_heights_m, dtype=torch.float32)
+    stages = cfg.stages if cfg.loss == "reference" else ((0.5, sum(e for _, e in cfg.stages)),)
+    total_epochs = sum(e for _, e in stages)
+    log, epoch = [], 0
+    for alpha, epochs in stages:
+        params = (
+            list(net.mean_branch.parameters()) + list(net.mean_out.parameters())
+            if alpha == 0
+            else list(net.std_branch.parameters()) + list(net.std_out.parameters())
+            if alpha == 1
+            else list(net.parameters())
+        )
+        opt = torch.optim.Adam(params, lr=cfg.learning_rate)
+        for _ in range(epochs):
+            ratio = tcfg.mask_ratio[0] + (tcfg.mask_ratio[1] - tcfg.mask_ratio[0]) * epoch / max(1, total_epochs - 1)
+            order = rng.permutation(len(maps.target))
+            losses = []
+            for b in range(math.ceil(len(order) / cfg.batch_size)):
+                idx = order[b * cfg.batch_size : (b + 1) * cfg.batch_size]
+                x, target, valid = make_inputs(maps, idx, 1 - ratio, tcfg, grid, rng)
+                xs = ss_inputs(x, heights)
+                mean, std = net(xs)
+                if cfg.loss == "reference":
+                    loss = reference_loss(
+                        mean, std, target, x[:, : cfg.layers * 2][:, cfg.layers :], valid, alpha, cfg.sample_scaling
+                    )
+                else:
+                    loss = gaussian_nll(mean, 2 * torch.log(std), target, valid)
+                opt.zero_grad()
+                loss.backward()
+                opt.step()
+                losses.append(loss.item())
+            epoch += 1
+            log.append({"epoch": epoch, "alpha": alpha, "loss": float(np.mean(losses))})
+            if progress:
+                print(f"spectrum surveying epoch {epoch}/{total_epochs} (α={alpha}): loss {log[-1]['loss']:.5f}")
+    return net, log
+
+
+def save_spectrum_surveying(net: SpectrumSurveyingNet, path: str | Path, stats: dict[str, Any] | None = None) -> None:
+    buffer = io.BytesIO()
+    torch.save({"state_dict": net.state_dict(), "config": asdict(net.config), "stats": stats or {}}, buffer)
+    with atomic_open(path, "wb") as f:
+        f.write(buffer.getvalue())
+
+
+@register_reconstructor("spectrum_surveying")
+class SpectrumSurveyingReconstructor:
+    """The trained Spectrum Surveying network: one deterministic pass, variance σ²."""
+
+    name = "spectrum_surveying"
+
+    def __init__(self, model_path: str | Path = DEFAULT_MODEL) -> None:
+        p = Path(model_path)
+        if not p.is_file():
+            raise FileNotFoundError(
+                f"{p}: no trained Spectrum Surveying model; train it with `uram-sim train spectrum-surveying`"
+            )
+        record = torch.load(p, weights_only=False, map_location="cpu")
+        c = record["config"]
+        self.net = SpectrumSurveyingNet(SSConfig(**{**c, "stages": tuple(tuple(s) for s in c["stages"])}))
+        self.net.load_state_dict(record["state_dict"])
+        self.net.eval()
+
+    @torch.no_grad()
+    def reconstruct(self, observation: Observation) -> Belief:
+        heights = torch.tensor(observation.grid.layer_heights_m, dtype=torch.float32)
+        x = ss_inputs(torch.from_numpy(observation.network_input())[None], heights)
+        mean, std = self.net(x)
+        m = mean[0].clamp(0, 1).numpy().astype(np.float32)
+        return Belief(m, (std[0] ** 2).numpy().astype(np.float32), np.zeros_like(m))
