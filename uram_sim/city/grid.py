@@ -66,3 +66,39 @@ class GridSpec:
         ys = y0 + (np.arange(rows) + 0.5) * self.cell_m
         x, y = np.meshgrid(xs, ys)
         return x, y
+
+    def interpolate(self, values: np.ndarray, points_m: np.ndarray, valid: np.ndarray | None = None) -> np.ndarray:
+        """Trilinear interpolation of ``values`` ``(layers, H, W)`` at ``points_m`` ``(N, 3)``.
+
+        Values live at cell centres on the layers; points outside the layer range use the
+        nearest layer, points beyond the outer cell centres the outer cells. Cells where
+        ``valid`` is False (inside buildings) are left out of the weights where a valid
+        neighbour exists.
+        """
+        pts = np.asarray(points_m, dtype=float).reshape(-1, 3)
+        vals = np.asarray(values, dtype=np.float64)
+        ok = np.ones(vals.shape, bool) if valid is None else np.asarray(valid, bool)
+        rows, cols = self.shape
+        heights = np.asarray(self.layer_heights_m, dtype=float)
+        n_layers = len(heights)
+        fx = np.clip((pts[:, 0] - self.origin_m[0]) / self.cell_m - 0.5, 0, cols - 1)
+        fy = np.clip((pts[:, 1] - self.origin_m[1]) / self.cell_m - 0.5, 0, rows - 1)
+        fz = np.interp(pts[:, 2], heights, np.arange(n_layers)) if n_layers > 1 else np.zeros(len(pts))
+        ix0 = np.minimum(np.floor(fx).astype(int), max(cols - 2, 0))
+        iy0 = np.minimum(np.floor(fy).astype(int), max(rows - 2, 0))
+        iz0 = np.minimum(np.floor(fz).astype(int), max(n_layers - 2, 0))
+        tx, ty, tz = fx - ix0, fy - iy0, fz - iz0
+        num, den, num_all = np.zeros(len(pts)), np.zeros(len(pts)), np.zeros(len(pts))
+        for dz, wz in ((0, 1 - tz), (1, tz)):
+            iz = np.minimum(iz0 + dz, n_layers - 1)
+            for dy, wy in ((0, 1 - ty), (1, ty)):
+                iy = np.minimum(iy0 + dy, rows - 1)
+                for dx, wx in ((0, 1 - tx), (1, tx)):
+                    ix = np.minimum(ix0 + dx, cols - 1)
+                    w = wz * wy * wx
+                    v = vals[iz, iy, ix]
+                    m = ok[iz, iy, ix]
+                    num += np.where(m, w * v, 0.0)
+                    den += np.where(m, w, 0.0)
+                    num_all += w * v
+        return np.where(den > 1e-9, num / np.maximum(den, 1e-12), num_all)

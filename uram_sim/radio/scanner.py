@@ -13,7 +13,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from uram_sim.city.grid import GridSpec
 from uram_sim.radio.field import RadioField
 
 
@@ -85,43 +84,10 @@ class Measurements:
 def interpolate_field(
     field: RadioField, points_m: np.ndarray, valid: np.ndarray | None = None, no_ray_db: float = -200.0
 ) -> np.ndarray:
-    """Path gain [dB] at ``points_m`` ``(N, 3)`` by trilinear interpolation.
-
-    The field lives at cell centres on its layers; points outside the layer range use the
-    nearest layer, points beyond the outer cell centres the outer cells. Cells in
-    ``valid == False`` (inside buildings) are left out of the weights where a valid
-    neighbour exists. No-ray cells count as ``no_ray_db``.
-    """
-    g: GridSpec = field.grid
-    pts = np.asarray(points_m, dtype=float).reshape(-1, 3)
-    values = np.where(np.isfinite(field.gain_db), field.gain_db, no_ray_db).astype(np.float64)
-    ok = np.ones(values.shape, bool) if valid is None else np.asarray(valid, bool)
-    rows, cols = g.shape
-    fx = np.clip((pts[:, 0] - g.origin_m[0]) / g.cell_m - 0.5, 0, cols - 1)
-    fy = np.clip((pts[:, 1] - g.origin_m[1]) / g.cell_m - 0.5, 0, rows - 1)
-    heights = np.asarray(g.layer_heights_m, dtype=float)
-    fz = np.interp(pts[:, 2], heights, np.arange(len(heights)))
-    ix0, iy0, iz0 = (
-        np.minimum(np.floor(f).astype(int), n - 2 if n > 1 else 0)
-        for f, n in ((fx, cols), (fy, rows), (fz, len(heights)))
-    )
-    tx, ty, tz = fx - ix0, fy - iy0, fz - iz0
-    num = np.zeros(len(pts))
-    den = np.zeros(len(pts))
-    num_all = np.zeros(len(pts))
-    for dz, wz in ((0, 1 - tz), (1, tz)):
-        for dy, wy in ((0, 1 - ty), (1, ty)):
-            for dx, wx in ((0, 1 - tx), (1, tx)):
-                iz = np.minimum(iz0 + dz, len(heights) - 1)
-                iy = np.minimum(iy0 + dy, rows - 1)
-                ix = np.minimum(ix0 + dx, cols - 1)
-                w = wz * wy * wx
-                v = values[iz, iy, ix]
-                m = ok[iz, iy, ix]
-                num += np.where(m, w * v, 0.0)
-                den += np.where(m, w, 0.0)
-                num_all += w * v
-    return np.where(den > 1e-9, num / np.maximum(den, 1e-12), num_all)
+    """Path gain [dB] at ``points_m`` ``(N, 3)`` by trilinear interpolation (see
+    :meth:`GridSpec.interpolate`); no-ray cells count as ``no_ray_db``."""
+    values = np.where(np.isfinite(field.gain_db), field.gain_db, no_ray_db)
+    return field.grid.interpolate(values, points_m, valid)
 
 
 def sample_times(t_start_s: float, t_end_s: float, rate_hz: float) -> np.ndarray:

@@ -1,0 +1,87 @@
+"""Stage II candidates (the dynamic PRM) and the non-learned planners."""
+
+import numpy as np
+import pytest
+from shapely.geometry import box
+
+from uram_sim.city import Building, City, GridSpec
+from uram_sim.mapping.occupancy import OccupancyMap, VoxelGrid
+from uram_sim.planning.planners import PlannerInput, make_planner
+from uram_sim.planning.prm import PRMConfig, sample_candidates
+from uram_sim.sim.camera import RayCastDepthCamera
+from uram_sim.sim.flight import DroneSim
+from uram_sim.sim.scene import compile_scene
+
+
+@pytest.fixture(scope="module")
+def seen_tower():
+    city = City("tower", (0, 0, 200, 200), (Building("tower", box(90, 90, 110, 110), height_m=60.0),))
+    scene = compile_scene(city)
+    sim = DroneSim(scene, camera=RayCastDepthCamera(scene, scene.config.camera))
+    frames = []
+    for p in [(50, 50, 40), (150, 50, 40), (150, 150, 40), (50, 150, 40), (100, 40, 40), (50, 100, 40)]:
+        sim.reset(p)
+        frames.append(sim.camera.capture(sim.data, 0.0))
+    occ = OccupancyMap(VoxelGrid.covering(city.extent_m, 80.0))
+    occ.fuse_all(frames, range_m=150)
+    return city, occ
+
+
+def test_candidates_are_in_the_ball_the_band_and_known_free_space(seen_tower):
+    city, occ = seen_tower
+    cfg = PRMConfig(candidates=16, radius_m=50.0, altitude_band_m=(10.0, 40.0))
+    pos = np.array([60.0, 100.0, 25.0])
+    c = sample_candidates(pos, occ, city.extent_m, cfg, np.random.default_rng(0))
+    assert c.points_m.shape == (16, 3) and c.valid.sum() >= 8
+    p = c.points_m[c.valid]
+    d = np.linalg.norm(p - pos, axis=1)
+    assert (d <= 50 + 1e-9).all() and (d >= 5).all()
+    assert ((p[:, 2] >= 10) & (p[:, 2] <= 40)).all()
+    assert occ.segments_are_free(np.broadcast_to(pos, p.shape), p, 1.5).all()
+    # none of them crosses the tower
+    tower = box(90 - 1.5, 90 - 1.5, 110 + 1.5, 110 + 1.5)
+    from shapely.geometry import LineString
+
+    assert not any(LineString([pos[:2], q[:2]]).intersects(tower) for q in p)
+    again = sample_candidates(pos, occ, city.extent_m, cfg, np.random.default_rng(0))
+    assert np.array_equal(again.points_m, c.points_m)
+
+
+def test_rows_that_cannot_be_filled_are_invalid():
+    occ = OccupancyMap(VoxelGrid.covering((0, 0, 100, 100), 60.0))  # nothing seen: nothing is free
+    c = sample_candidates(np.array([50.0, 50.0, 20.0]), occ, (0, 0, 100, 100), PRMConfig(), np.random.default_rng(0))
+    assert not c.valid.any() and np.allclose(c.points_m, [50, 50, 20])
+
+
+def _state(valid=None, u=None):
+    grid = GridSpec(cell_m=10.0, shape=(10, 10), layer_heights_m=(10.0, 30.0))
+    pos = np.array([50.0, 50.0, 20.0])
+    cands = np.array([[80.0, 50.0, 20.0], [20.0, 50.0, 20.0], [50.0, 90.0, 20.0], [50.0, 55.0, 20.0]])
+    u = np.zeros((2, 10, 10)) if u is None else u
+    return PlannerInput(pos, cands, np.ones(4, bool) if valid is None else valid, np.zeros((2, 10, 10)), u, grid, 500.0)
+
+
+def test_planners_never_choose_invalid_candidates():
+    valid = np.array([False, True, False, True])
+    for name in ("random", "greedy", "lawnmower"):
+        planner = make_planner(name)
+        planner.reset(1)
+        for _ in range(10):
+            assert valid[planner.choose(_state(valid))]
+    with pytest.raises(ValueError, match="no valid candidate"):
+        make_planner("greedy").choose(_state(np.zeros(4, bool)))
+    with pytest.raises(KeyError, match="no planner named"):
+        make_planner("teleport")
+
+
+def test_greedy_goes_for_uncertainty_per_metre():
+    u = np.zeros((2, 10, 10))
+    u[:, 5, 0:3] = 1.0  # west of the drone (x 0..30 m, y ~55 m)
+    assert make_planner("greedy").choose(_state(u=u)) == 1
+
+
+def test_lawnmower_follows_its_lanes():
+    planner = make_planner("lawnmower", spacing_m=20.0, altitude_m=20.0)
+    planner.reset(0)
+    first = planner.choose(_state())
+    assert first in (1, 3)  # towards the lane end nearest (10, 50) or the west

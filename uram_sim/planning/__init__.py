@@ -1,0 +1,1 @@
+"""Stage II candidates and the non-learned planners."""
