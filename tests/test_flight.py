@@ -120,3 +120,18 @@ def test_parameters_reach_the_model(open_scene):
     assert scene.model.actuator_dynprm[0, 0] == pytest.approx(params.motor_time_constant_s)
     with pytest.raises(ValueError, match="thrust_to_weight"):
         QuadrotorParams(thrust_to_weight=1.0)
+
+
+def test_depth_frames_wait_for_the_view_to_change():
+    from uram_sim.sim.scene import DepthCameraConfig, SceneConfig
+
+    scene = compile_scene(City("open", (0, 0, 200, 200), ()),
+                          config=SceneConfig(camera=DepthCameraConfig(rate_hz=10.0, min_move_m=10.0)))
+    sim = DroneSim(scene)
+    sim.reset((50, 50, 20))
+    r = sim.fly_to((110, 50, 20))  # 60 m
+    assert 6 <= len(r.frames) <= 8
+    gaps = np.linalg.norm(np.diff([f.position_m for f in r.frames], axis=0), axis=1)
+    assert (gaps >= 10 - 1e-6).all()
+    assert len(sim.hover(5.0).frames) == 0  # hovering: the view does not change
+    sim.close()

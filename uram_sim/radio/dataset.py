@@ -161,17 +161,18 @@ def _split(sources: list[str], cfg: DatasetConfig, rng: np.random.Generator) -> 
 def start_position(
     city: City, seed: int, altitude_m: float = 20.0, clearance_m: float = 5.0, edge_m: float = 20.0
 ) -> tuple[float, float, float]:
-    """A free start at ``altitude_m``: outside every building that reaches that altitude
-    (with ``clearance_m``) and ``edge_m`` inside the scene."""
+    """A free start at ``altitude_m`` above open ground: at least ``clearance_m`` from every
+    footprint (so the first depth frame sees the street around the drone, not one roof) and
+    ``edge_m`` inside the scene."""
     rng = np.random.default_rng(np.random.SeedSequence([seed, 0x57A7]))
     x0, y0, x1, y1 = city.extent_m
     region = box(x0 + edge_m, y0 + edge_m, x1 - edge_m, y1 - edge_m)
-    tall = [b.footprint.buffer(clearance_m) for b in city.buildings if b.height_m > altitude_m - clearance_m]
+    near = [b.footprint.buffer(clearance_m) for b in city.buildings]
     for _ in range(10_000):
         p = Point(rng.uniform(region.bounds[0], region.bounds[2]), rng.uniform(region.bounds[1], region.bounds[3]))
-        if not any(f.contains(p) for f in tall):
+        if not any(f.contains(p) for f in near):
             return (round(p.x, 3), round(p.y, 3), float(altitude_m))
-    raise RuntimeError(f"city {city.name!r}: no free start position at {altitude_m} m")
+    raise RuntimeError(f"city {city.name!r}: no open ground for a start position")
 
 
 def plan_dataset(cfg: DatasetConfig, folder: Path, progress: Callable[[str], None] = print) -> dict[str, Any]:

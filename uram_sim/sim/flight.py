@@ -238,6 +238,8 @@ class DroneSim:
         self._record_every = max(1, round(self.tracker.control_hz / self.tracker.record_hz))
         self._frame_period_s = 1.0 / scene.config.camera.rate_hz
         self._next_frame_s = 0.0
+        self._min_move_m = scene.config.camera.min_move_m
+        self._last_frame_at: np.ndarray | None = None
         self._rot = np.empty(9)
         self._drag = self.params.linear_drag_nspm
         self._body = scene.drone_body_id
@@ -264,6 +266,13 @@ class DroneSim:
         self.data.ctrl[:] = self.params.hover_thrust_n
         mujoco.mj_forward(self.model, self.data)
         self._next_frame_s = 0.0
+        self._last_frame_at = None
+
+    def _moved_enough(self) -> bool:
+        if self._min_move_m <= 0 or self._last_frame_at is None:
+            return True
+        d = self.data.qpos[0:3] - self._last_frame_at
+        return float(d @ d) >= self._min_move_m**2
 
     def close(self) -> None:
         """Close the depth camera's renderer."""
@@ -339,8 +348,9 @@ class DroneSim:
                     outcome = Outcome.CRASHED
                     record()
                     break
-            if self.camera is not None and d.time >= self._next_frame_s - 1e-9:
+            if self.camera is not None and d.time >= self._next_frame_s - 1e-9 and self._moved_enough():
                 frames.append(self.camera.capture(d, float(d.time)))
+                self._last_frame_at = d.qpos[0:3].copy()
                 self._next_frame_s += self._frame_period_s * max(
                     1, math.floor((d.time - self._next_frame_s) / self._frame_period_s) + 1
                 )

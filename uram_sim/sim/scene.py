@@ -36,6 +36,8 @@ class DepthCameraConfig:
         range_m: Depth beyond this is "no return" [m].
         rate_hz: Frames per second of simulated time while flying [Hz].
         backend: ``"auto"``, ``"gl"`` (MuJoCo ``Renderer``) or ``"raycast"`` (``mj_multiRay``).
+        min_move_m: A frame is taken only once the drone has moved this far since the last
+            one (and no faster than ``rate_hz``): the view has to change to be worth a frame [m].
     """
 
     pitch_deg: float = 90.0
@@ -44,6 +46,7 @@ class DepthCameraConfig:
     range_m: float = 150.0
     rate_hz: float = 5.0
     backend: str = "auto"
+    min_move_m: float = 0.0
 
     def __post_init__(self) -> None:
         if not 0 < self.fov_deg < 170:

@@ -1,0 +1,69 @@
+"""The gymnasium environment: API conformance, determinism, budget and masking."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import uram_sim.envs  # noqa: F401  (registers the env)
+from uram_sim.envs import RadioMappingConfig, RadioMappingEnv
+
+
+def _config(**kw):
+    base = {"dataset": "fixture", "split": "eval", "budget_km": 0.25, "reconstructor": "idw"}
+    return RadioMappingConfig(**(base | kw))
+
+
+def _run(env, seed, policy=lambda mask, k: int(np.flatnonzero(mask)[k % mask.sum()])):
+    obs, info = env.reset(seed=seed)
+    trace, done, k = [obs["agent"].copy()], False, 0
+    while not done:
+        obs, r, term, trunc, info = env.step(policy(env.action_masks(), k))
+        trace.append(np.concatenate([obs["agent"], [r, info["rmse"]]]))
+        done, k = term or trunc, k + 1
+    return trace, info
+
+
+def test_check_env_passes():
+    from gymnasium.utils.env_checker import check_env
+
+    env = gym.make("uram_sim/RadioMapping-v0", config=_config(flight_mode="kinematic"))
+    check_env(env.unwrapped, skip_render_check=True)
+
+
+@pytest.mark.parametrize("mode", ["mujoco", "kinematic"])
+def test_budget_is_never_exceeded_and_episodes_end(mode):
+    env = RadioMappingEnv(_config(flight_mode=mode))
+    _, info = _run(env, seed=3)
+    assert info["distance_m"] == pytest.approx(250.0, abs=1e-6) and info["budget_left_m"] == 0.0
+    assert not info["crashed"]
+    env.close()
+
+
+def test_the_same_seed_gives_the_same_episode():
+    a, _ = _run(RadioMappingEnv(_config()), seed=5)
+    b, _ = _run(RadioMappingEnv(_config()), seed=5)
+    c, _ = _run(RadioMappingEnv(_config()), seed=6)
+    assert len(a) == len(b) and all(np.allclose(x, y) for x, y in zip(a, b, strict=True))
+    assert len(a) != len(c) or not all(np.allclose(x, y) for x, y in zip(a, c, strict=True))
+
+
+def test_observation_layout_and_masking():
+    env = RadioMappingEnv(_config())
+    obs, info = env.reset(seed=1)
+    assert obs["uncertainty"].shape == (2, 25, 25) and obs["candidates"].shape == (16, 6)
+    mask = env.action_masks()
+    assert mask.any() and np.array_equal(obs["candidates"][:, 5] == 1.0, mask)
+    assert obs["agent"][0] == pytest.approx(1.0)
+    assert "rmse" in info and "uncertainty" not in info  # the truth only reaches info, never the observation
+    if not mask.all():
+        bad = int(np.flatnonzero(~mask)[0])
+        _, r, term, _, info = env.step(bad)
+        assert info["invalid_action"] and r < 0 and not term and info["distance_m"] == 0.0
+
+
+def test_fixed_closed_loop_episodes_replay():
+    env = RadioMappingEnv(_config())
+    episode = env.episodes[0]
+    _, info = env.reset(seed=0, options={"episode": episode["id"]})
+    assert info["scene"] == episode["scene"]
+    assert np.allclose(env._sim.position_m, episode["start_m"], atol=1e-6)
