@@ -8,5 +8,5 @@ def test_readme_python_example_runs():
     text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
     code = re.search(r"## Python API.*?```python\n(.*?)```", text, re.S).group(1)
     namespace: dict = {}
-    exec(compile(code, "README.md", "exec"), namespace)  # noqa: S102
+    exec(compile(code, "README.md", "exec"), namespace)
     assert namespace["info"]["distance_m"] > 0
