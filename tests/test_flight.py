@@ -125,8 +125,9 @@ def test_parameters_reach_the_model(open_scene):
 def test_depth_frames_wait_for_the_view_to_change():
     from uram_sim.sim.scene import DepthCameraConfig, SceneConfig
 
-    scene = compile_scene(City("open", (0, 0, 200, 200), ()),
-                          config=SceneConfig(camera=DepthCameraConfig(rate_hz=10.0, min_move_m=10.0)))
+    scene = compile_scene(
+        City("open", (0, 0, 200, 200), ()), config=SceneConfig(camera=DepthCameraConfig(rate_hz=10.0, min_move_m=10.0))
+    )
     sim = DroneSim(scene)
     sim.reset((50, 50, 20))
     r = sim.fly_to((110, 50, 20))  # 60 m
