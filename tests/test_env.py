@@ -67,3 +67,35 @@ def test_fixed_closed_loop_episodes_replay():
     _, info = env.reset(seed=0, options={"episode": episode["id"]})
     assert info["scene"] == episode["scene"]
     assert np.allclose(env._sim.position_m, episode["start_m"], atol=1e-6)
+
+
+def test_bench_env_reports_steps_per_second_and_shares(tmp_path, capsys):
+    import json
+
+    from uram_sim.cli import main
+
+    out = tmp_path / "env.json"
+    assert (
+        main(
+            [
+                "bench",
+                "env",
+                "--dataset",
+                "fixture",
+                "--split",
+                "eval",
+                "--reconstructor",
+                "idw",
+                "--steps",
+                "4",
+                "--json-out",
+                str(out),
+            ]
+        )
+        == 0
+    )
+    doc = json.loads(out.read_text())
+    assert {r["mode"] for r in doc["rows"]} == {"mujoco", "kinematic"}
+    for r in doc["rows"]:
+        assert r["steps"] == 4 and r["steps_per_s"] > 0
+        assert sum(r["shares"].values()) == pytest.approx(1.0, abs=0.01)

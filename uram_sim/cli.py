@@ -349,6 +349,18 @@ def cmd_train_spectrum_surveying(args: argparse.Namespace) -> None:
     print(f"wrote {out}")
 
 
+def cmd_bench_env(args: argparse.Namespace) -> None:
+    from uram_sim.bench.env_speed import env_benchmark_markdown, run_env_benchmark
+    from uram_sim.envs.radio_mapping import RadioMappingConfig
+
+    cfg = RadioMappingConfig(dataset=args.dataset, split=args.split, reconstructor=args.reconstructor)
+    result = run_env_benchmark(cfg, steps=args.steps)
+    print(env_benchmark_markdown(result))
+    if args.json_out:
+        atomic_write_text(args.json_out, json.dumps(result, indent=1) + "\n")
+        print(f"wrote {args.json_out}")
+
+
 def cmd_demo(args: argparse.Namespace) -> None:
     from uram_sim.mapping.heightmap import HeightMapFusion
     from uram_sim.sim.flight import DroneSim
@@ -479,6 +491,14 @@ def build_parser() -> argparse.ArgumentParser:
     brec.add_argument("--seed", type=int, default=0)
     brec.add_argument("--out-dir", default="bench-recon")
     brec.set_defaults(func=cmd_bench_recon)
+
+    benv = bench.add_parser("env", help="decision steps/s per flight mode and where the time goes")
+    benv.add_argument("--dataset", default="uram-150")
+    benv.add_argument("--split", default="rl")
+    benv.add_argument("--reconstructor", default="bayes_unet")
+    benv.add_argument("--steps", type=int, default=40)
+    benv.add_argument("--json-out")
+    benv.set_defaults(func=cmd_bench_env)
 
     dataset = verbs.add_parser("dataset", help="build, describe and check radio-map datasets").add_subparsers(
         dest="dataset_verb", required=True

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass, field
 from functools import lru_cache
 from typing import Any, ClassVar
@@ -177,6 +178,7 @@ class RadioMappingEnv(gym.Env):
         )
         self.action_space = spaces.Discrete(m)
         self._sim: DroneSim | None = None
+        self.timings: dict[str, float] = dict.fromkeys(("flight", "camera", "scanner", "fusion", "belief", "prm"), 0.0)
 
     # --- episode life cycle ------------------------------------------------------------
 
@@ -237,6 +239,7 @@ class RadioMappingEnv(gym.Env):
         if not self.candidates.valid[a]:
             return self._obs(), -self.config.invalid_action_penalty, False, False, self._info(invalid_action=True)
         sim = self._sim
+        t0, cam0 = time.perf_counter(), sim.camera_seconds
         start = sim.position_m
         target = self.candidates.points_m[a].copy()
         length = float(np.linalg.norm(target - start))
@@ -248,6 +251,9 @@ class RadioMappingEnv(gym.Env):
             traj, frames, outcome, crash_with = result.trajectory, result.frames, result.outcome, result.crash_with
         else:
             traj, frames, outcome = self._fly_kinematic(start, target)
+        t1 = time.perf_counter()
+        self.timings["camera"] += sim.camera_seconds - cam0
+        self.timings["flight"] += (t1 - t0) - (sim.camera_seconds - cam0)
         traj = _cut(traj, self.budget_left_m)
         flown = traj.distance_m
         self.flown_m += flown
@@ -255,9 +261,15 @@ class RadioMappingEnv(gym.Env):
         if self.budget_left_m < 1e-6:  # rounding of the cut segment's length
             self.budget_left_m = 0.0
         self.samples.append(self.scanner.sample(traj.t_s, traj.pos_m))
+        t2 = time.perf_counter()
         self._fuse(frames)
+        t3 = time.perf_counter()
         prev = self.sigma
         self._update_belief()
+        t4 = time.perf_counter()
+        self.timings["fusion"] += t3 - t2
+        self.timings["belief"] += t4 - t3
+        self.timings["scanner"] += t2 - t1
         self.steps += 1
         if outcome is Outcome.CRASHED:
             self.crashed = True
@@ -267,7 +279,9 @@ class RadioMappingEnv(gym.Env):
             reward = -self.config.reward_beta * self.sigma / max(self.sigma0, 1e-12)
         else:
             reward = self.config.reward_alpha * (prev - self.sigma) / max(prev, 1e-12)
+        t5 = time.perf_counter()
         self._new_candidates()
+        self.timings["prm"] += time.perf_counter() - t5
         stuck = not self.candidates.valid.any()
         return self._obs(), float(reward), bool(exhausted or stuck), False, self._info(stuck=stuck)
 

@@ -239,6 +239,7 @@ class DroneSim:
         self._frame_period_s = 1.0 / scene.config.camera.rate_hz
         self._next_frame_s = 0.0
         self._min_move_m = scene.config.camera.min_move_m
+        self.camera_seconds = 0.0  # wall time spent capturing depth frames, for benchmarks
         self._last_frame_at: np.ndarray | None = None
         self._rot = np.empty(9)
         self._drag = self.params.linear_drag_nspm
@@ -349,7 +350,9 @@ class DroneSim:
                     record()
                     break
             if self.camera is not None and d.time >= self._next_frame_s - 1e-9 and self._moved_enough():
+                c0 = time.perf_counter()
                 frames.append(self.camera.capture(d, float(d.time)))
+                self.camera_seconds += time.perf_counter() - c0
                 self._last_frame_at = d.qpos[0:3].copy()
                 self._next_frame_s += self._frame_period_s * max(
                     1, math.floor((d.time - self._next_frame_s) / self._frame_period_s) + 1
