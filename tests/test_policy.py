@@ -1,0 +1,77 @@
+"""The transformer actor–critic: equivariance, masking, and a PPO smoke run."""
+
+import numpy as np
+import pytest
+import torch
+
+from uram_sim.policy.network import CandidateTransformer, fourier_features
+
+
+def _batch(b=3, m=8, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    cands = torch.rand(b, m, 6, generator=g)
+    cands[..., 5] = (torch.rand(b, m, generator=g) > 0.3).float()
+    cands[:, 0, 5] = 1.0
+    return torch.rand(b, 4, 12, 12, generator=g), torch.rand(b, 4, generator=g), cands
+
+
+def test_permutation_equivariance_and_masking():
+    torch.manual_seed(0)
+    net = CandidateTransformer(4).eval()
+    u, agent, cands = _batch()
+    logits, value = net(u, agent, cands)
+    perm = torch.randperm(cands.shape[1])
+    logits_p, value_p = net(u, agent, cands[:, perm])
+    assert torch.allclose(logits_p, logits[:, perm], atol=1e-4)
+    assert torch.allclose(value_p, value, atol=1e-4)
+    invalid = cands[..., 5] < 0.5
+    assert (logits[invalid] < -1e7).all() and (logits[~invalid] > -1e7).all()
+    probs = torch.softmax(logits, dim=1)
+    assert torch.allclose(probs[invalid], torch.zeros_like(probs[invalid]))
+
+
+def test_fourier_features_follow_the_paper():
+    u = torch.tensor([[0.25, 0.5, 1.0]])
+    f = fourier_features(u, 4)  # bands: sin(πu), cos(πu), sin(2πu), cos(2πu)
+    assert f.shape == (1, 12)
+    assert torch.allclose(f[0, :3], torch.sin(torch.pi * u[0]))
+    assert torch.allclose(f[0, 3:6], torch.cos(torch.pi * u[0]))
+    assert torch.allclose(f[0, 6:9], torch.sin(2 * torch.pi * u[0]))
+    assert torch.allclose(f[0, 9:12], torch.cos(2 * torch.pi * u[0]))
+
+
+@pytest.mark.slow
+def test_ppo_runs_with_the_policy_on_the_env():
+    from stable_baselines3 import PPO
+
+    from uram_sim.envs import RadioMappingConfig, RadioMappingEnv
+    from uram_sim.policy.sb3_policy import CandidatePolicy
+
+    env = RadioMappingEnv(
+        RadioMappingConfig(dataset="fixture", split="rl", budget_km=0.2, reconstructor="idw", flight_mode="kinematic")
+    )
+    model = PPO(
+        CandidatePolicy,
+        env,
+        n_steps=16,
+        batch_size=8,
+        n_epochs=1,
+        learning_rate=3e-4,
+        gamma=0.99,
+        gae_lambda=0.97,
+        clip_range=0.2,
+        vf_coef=0.5,
+        ent_coef=0.01,
+        max_grad_norm=0.5,
+        seed=0,
+        device="cpu",
+    )
+    model.learn(total_timesteps=32)
+    obs, _ = env.reset(seed=1)
+    for _ in range(5):
+        action, _ = model.predict(obs, deterministic=False)
+        assert env.action_masks()[int(action)]
+        obs, _, term, trunc, _ = env.step(int(action))
+        if term or trunc:
+            obs, _ = env.reset()
+    assert np.isfinite(model.logger.name_to_value.get("train/value_loss", 0.0))

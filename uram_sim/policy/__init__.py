@@ -1,0 +1,1 @@
+"""The learned planner: the transformer actor–critic and its PPO training."""
