@@ -85,3 +85,33 @@ def test_lawnmower_follows_its_lanes():
     planner.reset(0)
     first = planner.choose(_state())
     assert first in (1, 3)  # towards the lane end nearest (10, 50) or the west
+
+
+def test_surrogate_removes_uncertainty_along_the_path():
+    from uram_sim.planning.search import Surrogate
+
+    grid = GridSpec(cell_m=10.0, shape=(10, 10), layer_heights_m=(10.0, 30.0))
+    s = Surrogate()
+    cells = s.cell_points(grid)
+    u = np.ones(len(cells))
+    after = s.apply(u, cells, np.array([[5.0, 55.0, 10.0], [95.0, 55.0, 10.0]]))
+    near = (np.abs(cells[:, 1] - 55) < 1) & (cells[:, 2] == 10)
+    far = np.abs(cells[:, 1] - 55) > 30
+    assert after[near].max() < 0.5 and np.allclose(after[far], 1.0)
+
+
+@pytest.mark.parametrize("name", ["cmaes", "mcts"])
+def test_search_planners_pick_valid_candidates_towards_uncertainty(name, seen_tower):
+    city, occ = seen_tower
+    grid = GridSpec(cell_m=10.0, shape=(20, 20), layer_heights_m=(10.0, 30.0))
+    pos = np.array([60.0, 60.0, 25.0])
+    cands = sample_candidates(pos, occ, city.extent_m, PRMConfig(candidates=12), np.random.default_rng(0))
+    u = np.full((2, 20, 20), 0.01)
+    u[:, :8, :3] = 1.0  # uncertain strip in the west (x < 30 m, y < 80 m)
+    state = PlannerInput(pos, cands.points_m, cands.valid, np.zeros((2, 20, 20)), u, grid, 300.0, occupancy=occ)
+    planner = make_planner(name)
+    planner.reset(0)
+    a = planner.choose(state)
+    assert cands.valid[a]
+    west = cands.points_m[cands.valid][:, 0].min()
+    assert cands.points_m[a, 0] < 60 and cands.points_m[a, 0] <= west + 25  # heads west

@@ -8,7 +8,7 @@ the drone's position and the remaining budget) and never chooses an invalid row.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -27,6 +27,9 @@ class PlannerInput:
         uncertainty: ``(layers, H, W)`` belief uncertainty U.
         grid: The belief's grid.
         budget_left_m: Remaining travel budget [m].
+        occupancy: The drone's OccupancyMap (planners that look ahead draw candidates from it).
+        prm_radius_m: The PRM's kinematic radius [m].
+        altitude_band_m: The PRM's altitude band [m].
     """
 
     position_m: np.ndarray
@@ -36,6 +39,9 @@ class PlannerInput:
     uncertainty: np.ndarray
     grid: GridSpec
     budget_left_m: float
+    occupancy: Any = None
+    prm_radius_m: float = 50.0
+    altitude_band_m: tuple[float, float] = (10.0, 40.0)
 
 
 class Planner(Protocol):
@@ -139,9 +145,13 @@ PLANNERS = {"random": RandomPlanner, "greedy": GreedyPlanner, "lawnmower": Lawnm
 
 
 def make_planner(name: str, **kwargs: object) -> Planner:
-    """A planner by name."""
+    """A planner by name (``random``, ``greedy``, ``lawnmower``, ``cmaes``, ``mcts``)."""
+    if name in ("cmaes", "mcts"):
+        from uram_sim.planning.search import CMAESPlanner, MCTSPlanner
+
+        return (CMAESPlanner if name == "cmaes" else MCTSPlanner)(**kwargs)  # type: ignore[arg-type]
     if name not in PLANNERS:
-        raise KeyError(f"no planner named {name!r}; available: {', '.join(sorted(PLANNERS))}")
+        raise KeyError(f"no planner named {name!r}; available: {', '.join(sorted([*PLANNERS, 'cmaes', 'mcts']))}")
     return PLANNERS[name](**kwargs)  # type: ignore[arg-type]
 
 
