@@ -99,3 +99,19 @@ def test_bench_env_reports_steps_per_second_and_shares(tmp_path, capsys):
     for r in doc["rows"]:
         assert r["steps"] == 4 and r["steps_per_s"] > 0
         assert sum(r["shares"].values()) == pytest.approx(1.0, abs=0.01)
+
+
+@pytest.mark.parametrize("name", ["random", "greedy", "lawnmower", "cmaes", "mcts"])
+def test_every_planner_flies_an_episode(name):
+    from uram_sim.planning.planners import make_planner
+
+    env = RadioMappingEnv(_config(budget_km=0.15))
+    planner = make_planner(name)
+    planner.reset(0)
+    env.reset(seed=2)
+    done = False
+    while not done:
+        _, _, term, trunc, info = env.step(planner.choose(env.planner_input()))
+        assert not info.get("invalid_action")
+        done = term or trunc
+    assert info["distance_m"] <= 150.0 + 1e-6 and not info["crashed"]

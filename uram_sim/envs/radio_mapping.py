@@ -19,6 +19,7 @@ from uram_sim.mapping.heightmap import HeightMapFusion
 from uram_sim.mapping.measurements import rasterize_measurements
 from uram_sim.mapping.occupancy import OccupancyMap, VoxelGrid
 from uram_sim.mapping.surfaces import frame_surfaces
+from uram_sim.planning.planners import PlannerInput
 from uram_sim.planning.prm import PRMConfig, sample_candidates
 from uram_sim.radio.dataset import dataset_dir, load_manifest, start_position
 from uram_sim.radio.field import CLIP_DB, grid_from_doc, load_shard, normalize_gain_db, valid_cells
@@ -284,6 +285,21 @@ class RadioMappingEnv(gym.Env):
         self.timings["prm"] += time.perf_counter() - t5
         stuck = not self.candidates.valid.any()
         return self._obs(), float(reward), bool(exhausted or stuck), False, self._info(stuck=stuck)
+
+    def planner_input(self) -> PlannerInput:
+        """The current state as the non-learned planners see it."""
+        return PlannerInput(
+            self._sim.position_m,
+            self.candidates.points_m.copy(),
+            self.candidates.valid.copy(),
+            self.belief.mean,
+            self.belief.uncertainty,
+            self.grid,
+            self.budget_left_m,
+            occupancy=self.occupancy,
+            prm_radius_m=self.config.radius_m,
+            altitude_band_m=self.config.altitude_band_m,
+        )
 
     def action_masks(self) -> np.ndarray:
         """Which candidates may be chosen (for maskable algorithms)."""
