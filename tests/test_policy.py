@@ -75,3 +75,37 @@ def test_ppo_runs_with_the_policy_on_the_env():
         if term or trunc:
             obs, _ = env.reset()
     assert np.isfinite(model.logger.name_to_value.get("train/value_loss", 0.0))
+
+
+@pytest.mark.slow
+def test_train_policy_writes_the_agent_and_resumes(tmp_path):
+    from uram_sim.envs import RadioMappingConfig
+    from uram_sim.policy.train import PPOConfig, train_policy
+
+    env = RadioMappingConfig(dataset="fixture", split="rl", budget_km=0.1, reconstructor="idw", flight_mode="kinematic")
+    cfg = PPOConfig(
+        env=env,
+        out_dir=str(tmp_path / "agent"),
+        total_steps=16,
+        n_envs=1,
+        n_steps=16,
+        batch_size=8,
+        n_epochs=1,
+        eval_every=8,
+        eval_episodes=1,
+    )
+    result = train_policy(cfg)
+    assert {"eval_rmse", "eval_sigma", "eval_crash_share"} <= set(result)
+    out = tmp_path / "agent"
+    assert {"checkpoint.zip", "eval.csv", "progress.csv", "learning_curve.png", "train_config.json"} <= {
+        p.name for p in out.iterdir()
+    }
+    rows_before = len((out / "eval.csv").read_text().splitlines())
+    train_policy(replace_steps(cfg, 32))
+    assert len((out / "eval.csv").read_text().splitlines()) > rows_before
+
+
+def replace_steps(cfg, steps):
+    from dataclasses import replace
+
+    return replace(cfg, total_steps=steps)

@@ -361,6 +361,33 @@ def cmd_bench_env(args: argparse.Namespace) -> None:
         print(f"wrote {args.json_out}")
 
 
+def cmd_train_policy(args: argparse.Namespace) -> None:
+    from uram_sim.envs.radio_mapping import RadioMappingConfig
+    from uram_sim.policy.train import PPOConfig, train_policy
+
+    env = RadioMappingConfig(
+        dataset=args.dataset,
+        split="rl",
+        budget_km=args.budget_km,
+        reconstructor=args.reconstructor,
+        flight_mode=args.flight_mode,
+    )
+    cfg = PPOConfig(
+        env=env,
+        out_dir=args.out_dir,
+        total_steps=args.steps,
+        n_envs=args.envs,
+        eval_every=args.eval_every,
+        eval_episodes=args.eval_episodes,
+        seed=args.seed,
+    )
+    result = train_policy(cfg, resume=not args.restart)
+    print(
+        f"trained {args.out_dir}: held-out final RMSE {result['eval_rmse']:.4f} ± {result['eval_rmse_std']:.4f}, "
+        f"Σ {result['eval_sigma']:.1f}, crashes {100 * result['eval_crash_share']:.0f} %"
+    )
+
+
 def cmd_demo(args: argparse.Namespace) -> None:
     from uram_sim.mapping.heightmap import HeightMapFusion
     from uram_sim.sim.flight import DroneSim
@@ -548,6 +575,20 @@ def build_parser() -> argparse.ArgumentParser:
     tss.add_argument("--width", type=int, default=24)
     tss.add_argument("--seed", type=int, default=0)
     tss.set_defaults(func=cmd_train_spectrum_surveying)
+
+    tpol = train.add_parser("policy", help="PPO training of the transformer policy on the RL subset; resumes")
+    tpol.add_argument("--dataset", default="uram-150")
+    tpol.add_argument("--reconstructor", default="bayes_unet")
+    tpol.add_argument("--budget-km", type=_positive, default=1.0)
+    tpol.add_argument("--flight-mode", choices=("mujoco", "kinematic"), default="mujoco")
+    tpol.add_argument("--steps", type=int, default=200_000)
+    tpol.add_argument("--envs", type=int, default=2)
+    tpol.add_argument("--eval-every", type=int, default=10_000)
+    tpol.add_argument("--eval-episodes", type=int, default=10)
+    tpol.add_argument("--out-dir", default="agents/ppo_transformer")
+    tpol.add_argument("--seed", type=int, default=0)
+    tpol.add_argument("--restart", action="store_true")
+    tpol.set_defaults(func=cmd_train_policy)
 
     demo = verbs.add_parser("demo", help="the main job on the embedded default")
     demo.add_argument("--out-dir", default="demo-output")

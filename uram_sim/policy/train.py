@@ -1,0 +1,217 @@
+"""PPO training of the transformer policy (paper Algorithm 3), readable top to bottom.
+
+The environments draw episodes from the dataset's RL subset (10 test-split scenes × 10
+transmitters, paper §VI-C) with the Stage I reconstructor frozen; parallel environments
+run in subprocesses. Every ``eval_every`` steps the policy flies held-out closed-loop
+episodes (evaluation scenes it never trains on) and the mean final RMSE and Σ go to
+``eval.csv``; training progress goes to ``progress.csv`` and ``learning_curve.png``.
+Checkpoints are written atomically; ``resume=True`` continues from the last one.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from uram_sim.envs.radio_mapping import RadioMappingConfig, RadioMappingEnv
+from uram_sim.fileio import atomic_open, atomic_write_bytes, atomic_write_text
+
+
+@dataclass(frozen=True)
+class PPOConfig:
+    """Settings of ``uram-sim train policy`` (the paper's RL hyperparameters as defaults).
+
+    Attributes:
+        env: The environment (its split is the training split).
+        eval_split: Split of the held-out evaluation episodes.
+        eval_episodes: Held-out episodes per evaluation.
+        out_dir: Where the agent goes.
+        total_steps: Environment steps to train for.
+        n_envs: Parallel environments (subprocesses when more than one).
+        learning_rate: Adam step size.
+        gamma: Discount factor.
+        gae_lambda: GAE λ.
+        clip_range: PPO clip ε.
+        vf_coef: c1, value-loss weight.
+        ent_coef: c2, entropy weight.
+        max_grad_norm: Gradient clipping.
+        batch_size: Minibatch size.
+        n_epochs: Epochs per update.
+        n_steps: Rollout length per update (over all environments).
+        eval_every: Steps between evaluations.
+        seed: Seed of everything.
+    """
+
+    env: RadioMappingConfig = field(default_factory=RadioMappingConfig)
+    eval_split: str = "eval"
+    eval_episodes: int = 10
+    out_dir: str = "agents/ppo_transformer"
+    total_steps: int = 200_000
+    n_envs: int = 2
+    learning_rate: float = 3e-4
+    gamma: float = 0.99
+    gae_lambda: float = 0.97
+    clip_range: float = 0.2
+    vf_coef: float = 0.5
+    ent_coef: float = 0.01
+    max_grad_norm: float = 0.5
+    batch_size: int = 128
+    n_epochs: int = 4
+    n_steps: int = 1024
+    eval_every: int = 10_000
+    seed: int = 0
+
+
+def _make_env(cfg: RadioMappingConfig, seed: int):
+    def make() -> RadioMappingEnv:
+        from stable_baselines3.common.monitor import Monitor
+
+        env = Monitor(RadioMappingEnv(cfg))
+        env.reset(seed=seed)
+        return env
+
+    return make
+
+
+def evaluate_policy(model: Any, cfg: RadioMappingConfig, episodes: list[dict[str, Any]]) -> dict[str, float]:
+    """Mean final RMSE, Σ and crash share of ``model`` on fixed closed-loop episodes."""
+    env = RadioMappingEnv(cfg)
+    rmse, sigma, crashes = [], [], 0
+    for ep in episodes:
+        obs, info = env.reset(seed=ep["seed"], options={"episode": ep["id"]})
+        done = False
+        while not done:
+            action, _ = model.predict(obs, deterministic=True)
+            obs, _, term, trunc, info = env.step(int(action))
+            done = term or trunc
+        rmse.append(info["rmse"])
+        sigma.append(info["sigma"])
+        crashes += int(info["crashed"])
+    env.close()
+    return {
+        "eval_rmse": float(np.mean(rmse)),
+        "eval_rmse_std": float(np.std(rmse)),
+        "eval_sigma": float(np.mean(sigma)),
+        "eval_crash_share": crashes / max(1, len(episodes)),
+    }
+
+
+def train_policy(cfg: PPOConfig, resume: bool = True) -> dict[str, Any]:
+    """Train (or continue) the PPO policy; returns the last evaluation."""
+    import torch
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+
+    from uram_sim.policy.sb3_policy import CandidatePolicy
+
+    torch.set_num_threads(1)
+    out = Path(cfg.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    factories = [_make_env(cfg.env, cfg.seed + i) for i in range(cfg.n_envs)]
+    venv = SubprocVecEnv(factories) if cfg.n_envs > 1 else DummyVecEnv(factories)
+    eval_cfg = replace(cfg.env, split=cfg.eval_split)
+    held_out = RadioMappingEnv(eval_cfg).episodes[: cfg.eval_episodes]
+    ckpt = out / "checkpoint.zip"
+    ppo_kwargs = {
+        "learning_rate": cfg.learning_rate,
+        "gamma": cfg.gamma,
+        "gae_lambda": cfg.gae_lambda,
+        "clip_range": cfg.clip_range,
+        "vf_coef": cfg.vf_coef,
+        "ent_coef": cfg.ent_coef,
+        "max_grad_norm": cfg.max_grad_norm,
+        "batch_size": cfg.batch_size,
+        "n_epochs": cfg.n_epochs,
+        "n_steps": max(1, cfg.n_steps // cfg.n_envs),
+        "seed": cfg.seed,
+        "device": "cpu",
+    }
+    if resume and ckpt.is_file():
+        model = PPO.load(ckpt, env=venv, device="cpu")
+    else:
+        model = PPO(CandidatePolicy, venv, **ppo_kwargs)
+    atomic_write_text(out / "train_config.json", json.dumps(asdict(cfg), indent=1, default=str) + "\n")
+    evals: list[dict[str, Any]] = _read_csv(out / "eval.csv")
+    progress: list[dict[str, Any]] = _read_csv(out / "progress.csv")
+
+    class Periodic(BaseCallback):
+        def _on_step(self) -> bool:
+            for info in self.locals.get("infos", []):
+                if "episode" in info:
+                    progress.append(
+                        {
+                            "step": self.num_timesteps,
+                            "episode_return": info["episode"]["r"],
+                            "final_rmse": info.get("rmse"),
+                            "final_sigma": info.get("sigma"),
+                        }
+                    )
+            if (
+                self.num_timesteps // cfg.eval_every
+                > (self.num_timesteps - self.training_env.num_envs) // cfg.eval_every
+            ):
+                evals.append({"step": self.num_timesteps, **evaluate_policy(self.model, eval_cfg, held_out)})
+                _save(self.model, out, evals, progress)
+            return True
+
+    remaining = max(0, cfg.total_steps - model.num_timesteps)
+    if remaining:
+        model.learn(total_timesteps=remaining, callback=Periodic(), reset_num_timesteps=False)
+    evals.append({"step": model.num_timesteps, **evaluate_policy(model, eval_cfg, held_out)})
+    _save(model, out, evals, progress)
+    venv.close()
+    return evals[-1]
+
+
+def _save(model: Any, out: Path, evals: list[dict[str, Any]], progress: list[dict[str, Any]]) -> None:
+    buffer = io.BytesIO()
+    model.save(buffer)
+    atomic_write_bytes(out / "checkpoint.zip", buffer.getvalue())
+    _write_csv(out / "eval.csv", evals)
+    _write_csv(out / "progress.csv", progress)
+    _plot(out / "learning_curve.png", evals, progress)
+
+
+def _read_csv(path: Path) -> list[dict[str, Any]]:
+    if not path.is_file():
+        return []
+    with path.open(newline="") as f:
+        return [{k: float(v) if v not in ("", "None") else None for k, v in r.items()} for r in csv.DictReader(f)]
+
+
+def _write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
+    keys = list(dict.fromkeys(k for r in rows for k in r))
+    with atomic_open(path, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=keys)
+        writer.writeheader()
+        writer.writerows(rows)
+
+
+def _plot(path: Path, evals: list[dict[str, Any]], progress: list[dict[str, Any]]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 3.6))
+    if progress:
+        a.plot([r["step"] for r in progress], [r["episode_return"] for r in progress], ".", alpha=0.4)
+    a.set_xlabel("environment steps")
+    a.set_ylabel("training episode return")
+    if evals:
+        b.plot([r["step"] for r in evals], [r["eval_rmse"] for r in evals], "o-")
+    b.set_xlabel("environment steps")
+    b.set_ylabel("held-out final RMSE (normalised)")
+    for ax in (a, b):
+        ax.grid(alpha=0.3)
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    atomic_write_bytes(path, buffer.getvalue())
