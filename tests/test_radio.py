@@ -237,3 +237,14 @@ def test_rasteriser_means_and_counts():
     assert obs.count[1, 0, 1] == 1 and obs.mean_db[1, 0, 1] == pytest.approx(-70.0)
     assert obs.count.sum() == 3  # 40 m is no layer's, x = −5 is off the grid
     assert np.isnan(obs.mean_db[~obs.observed]).all()
+
+
+def test_scattering_coefficient_reaches_the_materials(tmp_path):
+    city = City("one", (0, 0, 50, 50), (Building("a", box(10, 10, 30, 30), height_m=20.0),))
+    tracer = SionnaTracer(RadioConfig(scattering_coefficient=0.3, diffuse_reflection=True))
+    scene = tracer._load(city, tmp_path)
+    assert {k: float(np.asarray(m.scattering_coefficient).ravel()[0]) for k, m in scene.radio_materials.items()} == {
+        "itu_concrete": pytest.approx(0.3),
+        "itu_brick": pytest.approx(0.3),
+        "itu_very_dry_ground": pytest.approx(0.3),
+    }

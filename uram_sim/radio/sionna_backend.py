@@ -198,6 +198,9 @@ class SionnaTracer:
         scene.frequency = cfg.frequency_hz
         scene.tx_array = rt.PlanarArray(num_rows=1, num_cols=1, pattern="iso", polarization="V")
         scene.rx_array = rt.PlanarArray(num_rows=1, num_cols=1, pattern="iso", polarization="V")
+        # ITU materials ignore a scattering coefficient given in the XML: set it on the objects
+        for material in scene.radio_materials.values():
+            material.scattering_coefficient = float(cfg.scattering_coefficient)
         return scene
 
     def solve_layer(self, scene, grid: GridSpec, z_m: float, samples: int, seed: int) -> np.ndarray:
