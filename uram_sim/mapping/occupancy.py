@@ -124,7 +124,6 @@ class OccupancyMap:
         """
         surf = frame if isinstance(frame, FrameSurfaces) else frame_surfaces(frame)
         g, evidence = self.grid, self._evidence
-        free = np.zeros(g.shape, dtype=bool)
         # 1. ray carving (subsampled rays), stopping short of the hit voxel
         s = self.carve_stride
         pts = surf.points_m[::s, ::s].reshape(-1, 3)
@@ -139,15 +138,19 @@ class OccupancyMap:
             hit = hit | missing
         delta, length = delta[hit], length[hit]
         step = 0.5 * g.voxel_m
-        if length.size:
-            n_samples = int(np.ceil(length.max() / step))
-            frac = (np.arange(n_samples) + 0.5) * step
-            samples = surf.camera_m + delta[:, None, :] * (frac[None, :, None] / length[:, None, None])
-            keep = frac[None, :] < (length[:, None] - 0.75 * g.voxel_m)
-            idx, inside = g.index(samples[keep])
+        # samples every half voxel along each ray, stopping short of its hit voxel; only the
+        # samples each ray needs are made (rays differ a lot in length)
+        counts = np.maximum(0, np.ceil((length - 0.75 * g.voxel_m) / step - 0.5)).astype(np.int64)
+        if counts.sum():
+            ray = np.repeat(np.arange(len(counts)), counts)
+            k = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
+            frac = ((k + 0.5) * step / length[ray])[:, None]
+            samples = surf.camera_m + delta[ray] * frac
+            idx, inside = g.index(samples)
             idx = idx[inside]
-            free[idx[:, 0], idx[:, 1], idx[:, 2]] = True
-        evidence[free & (evidence != OCCUPIED)] = FREE
+            flat = np.unique(np.ravel_multi_index((idx[:, 0], idx[:, 1], idx[:, 2]), g.shape))
+            free_flat = evidence.reshape(-1)
+            free_flat[flat[free_flat[flat] != OCCUPIED]] = FREE
         # hits are occupied; ground hits sit at z = 0 up to rounding, inside the grid's floor
         floor = g.origin_m[2] + 1e-6
         hits = surf.points_m[surf.hit]
