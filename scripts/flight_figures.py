@@ -21,14 +21,8 @@ from uram_sim.fileio import atomic_write_text
 from uram_sim.mapping.heightmap import HeightMapFusion
 from uram_sim.mapping.occupancy import OccupancyMap, VoxelGrid
 from uram_sim.sim.camera import GLDepthCamera, RayCastDepthCamera
-from uram_sim.sim.flight import DroneSim, Outcome
+from uram_sim.sim.flight import DroneSim, Outcome, boustrophedon, distance_to_segment
 from uram_sim.sim.scene import compile_scene
-
-
-def _segment_distance(points: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    u = (b - a) / np.linalg.norm(b - a)
-    t = np.clip((points - a) @ u, 0, np.linalg.norm(b - a))
-    return np.linalg.norm(points - (a + t[:, None] * u), axis=1)
 
 
 def tracking(seed: int = 7, segments: int = 20) -> dict[str, float]:
@@ -47,7 +41,7 @@ def tracking(seed: int = 7, segments: int = 20) -> dict[str, float]:
         r = sim.fly_to(b)
         if r.outcome is not Outcome.ARRIVED:
             raise RuntimeError(f"segment {len(rms)} did not arrive: {r.outcome.value}")
-        rms.append(float(np.sqrt(np.mean(_segment_distance(r.trajectory.pos_m, a, b) ** 2))))
+        rms.append(float(np.sqrt(np.mean(distance_to_segment(r.trajectory.pos_m, a, b) ** 2))))
         arrival.append(float(np.linalg.norm(r.trajectory.pos_m[-1] - b)))
     start = sim.position_m
     drift = float(np.linalg.norm(sim.hover(10.0).trajectory.pos_m - start, axis=1).max())
@@ -61,13 +55,9 @@ def tracking(seed: int = 7, segments: int = 20) -> dict[str, float]:
 
 
 def _survey_frames(sim: DroneSim, altitude: float, spacing: float = 40.0) -> list:
-    x0, y0, x1, y1 = sim.scene.city.extent_m
-    sim.reset((x0 + 10, y0 + 10, altitude))
-    waypoints = []
-    for i, y in enumerate(np.arange(y0 + 10, y1, spacing)):
-        xs = (x0 + 10, x1 - 10) if i % 2 == 0 else (x1 - 10, x0 + 10)
-        waypoints += [(xs[0], y, altitude), (xs[1], y, altitude)]
-    r = sim.fly_waypoints(waypoints)
+    route = boustrophedon(sim.scene.city.extent_m, altitude, spacing)
+    sim.reset(route[0])
+    r = sim.fly_waypoints(route[1:])
     if r.outcome is not Outcome.ARRIVED:
         raise RuntimeError(f"survey did not arrive: {r.outcome.value}")
     return r.frames

@@ -6,7 +6,7 @@ from shapely.geometry import box
 
 from uram_sim.city import Building, City
 from uram_sim.sim.controller import GeometricController
-from uram_sim.sim.flight import DroneSim, Outcome, SpeedProfile, TrackerConfig
+from uram_sim.sim.flight import DroneSim, Outcome, SpeedProfile, TrackerConfig, distance_to_segment
 from uram_sim.sim.quadrotor import QuadrotorParams
 from uram_sim.sim.scene import compile_scene
 
@@ -14,12 +14,6 @@ from uram_sim.sim.scene import compile_scene
 @pytest.fixture(scope="module")
 def open_scene():
     return compile_scene(City("open", (0, 0, 400, 400), ()))
-
-
-def _distance_to_segment(points, a, b):
-    u = (b - a) / np.linalg.norm(b - a)
-    t = np.clip((points - a) @ u, 0, np.linalg.norm(b - a))
-    return np.linalg.norm(points - (a + t[:, None] * u), axis=1)
 
 
 def test_tracks_20_random_segments_at_10_mps(open_scene):
@@ -36,7 +30,7 @@ def test_tracks_20_random_segments_at_10_mps(open_scene):
             continue
         r = sim.fly_to(b)
         assert r.outcome is Outcome.ARRIVED
-        dist = _distance_to_segment(r.trajectory.pos_m, a, b)
+        dist = distance_to_segment(r.trajectory.pos_m, a, b)
         rms.append(np.sqrt(np.mean(dist**2)))
         arrivals.append(np.linalg.norm(r.trajectory.pos_m[-1] - b))
         peak_speed = max(peak_speed, np.linalg.norm(r.trajectory.vel_mps, axis=1).max())

@@ -11,7 +11,7 @@ from uram_sim.mapping.heightmap import HeightMapFusion
 from uram_sim.mapping.occupancy import FREE, OCCUPIED, UNKNOWN, OccupancyMap, VoxelGrid
 from uram_sim.mapping.surfaces import frame_surfaces
 from uram_sim.sim.camera import GLDepthCamera, RayCastDepthCamera, make_depth_camera
-from uram_sim.sim.flight import DroneSim, Outcome
+from uram_sim.sim.flight import DroneSim, Outcome, boustrophedon
 from uram_sim.sim.scene import BUILDING_GEOM_PREFIX, DepthCameraConfig, SceneConfig, compile_scene
 
 
@@ -73,13 +73,9 @@ def test_explicit_gl_backend_errors_clearly_when_mujoco_uses_another(monkeypatch
 
 def _survey(scene, altitude, spacing=40.0):
     sim = DroneSim(scene, camera=RayCastDepthCamera(scene, scene.config.camera))
-    x0, y0, x1, y1 = scene.city.extent_m
-    sim.reset((x0 + 10, y0 + 10, altitude))
-    waypoints = []
-    for i, y in enumerate(np.arange(y0 + 10, y1, spacing)):
-        xs = (x0 + 10, x1 - 10) if i % 2 == 0 else (x1 - 10, x0 + 10)
-        waypoints += [(xs[0], y, altitude), (xs[1], y, altitude)]
-    result = sim.fly_waypoints(waypoints)
+    route = boustrophedon(scene.city.extent_m, altitude, spacing)
+    sim.reset(route[0])
+    result = sim.fly_waypoints(route[1:])
     assert result.outcome is Outcome.ARRIVED
     return sim, result.frames
 

@@ -13,6 +13,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from uram_sim.city.grid import GridSpec
+from uram_sim.sim.flight import boustrophedon
 
 
 @dataclass(frozen=True)
@@ -119,13 +120,8 @@ class LawnmowerPlanner:
         self._lane, self._next = [], 0
 
     def _build(self, grid: GridSpec, start: np.ndarray) -> None:
-        x0, y0, x1, y1 = grid.extent_m
-        m = self.spacing_m / 2
-        ys = np.arange(y0 + m, y1 - m + 1e-9, self.spacing_m)
-        pts = []
-        for i, y in enumerate(ys):
-            xs = (x0 + m, x1 - m) if i % 2 == 0 else (x1 - m, x0 + m)
-            pts += [np.array([xs[0], y, self.altitude_m]), np.array([xs[1], y, self.altitude_m])]
+        route = boustrophedon(grid.extent_m, self.altitude_m, self.spacing_m, margin_m=self.spacing_m / 2)
+        pts = [np.array(p) for p in route]
         # start with the lane end nearest the drone, then follow the pattern
         first = int(np.argmin([np.linalg.norm(p[:2] - start[:2]) for p in pts]))
         self._lane = pts[first:] + pts[:first][::-1]

@@ -405,3 +405,24 @@ class DroneSim:
             sum(p.sim_time_s for p in parts),
             sum(p.wall_time_s for p in parts),
         )
+
+
+def distance_to_segment(points_m: np.ndarray, a_m: np.ndarray, b_m: np.ndarray) -> np.ndarray:
+    """Distance [m] of each point ``(N, 3)`` to the segment from ``a_m`` to ``b_m``."""
+    a, b = np.asarray(a_m, float), np.asarray(b_m, float)
+    length = float(np.linalg.norm(b - a))
+    u = (b - a) / max(length, 1e-12)
+    t = np.clip((np.asarray(points_m) - a) @ u, 0, length)
+    return np.linalg.norm(points_m - (a + t[:, None] * u), axis=1)
+
+
+def boustrophedon(
+    extent_m: tuple[float, float, float, float], altitude_m: float, spacing_m: float, margin_m: float = 10.0
+) -> list[tuple[float, float, float]]:
+    """A lawnmower route: lanes along x, ``spacing_m`` apart in y, ``margin_m`` inside the extent."""
+    x0, y0, x1, y1 = extent_m
+    route = []
+    for i, y in enumerate(np.arange(y0 + margin_m, y1 - margin_m + 1e-9, spacing_m)):
+        xs = (x0 + margin_m, x1 - margin_m) if i % 2 == 0 else (x1 - margin_m, x0 + margin_m)
+        route += [(float(xs[0]), float(y), float(altitude_m)), (float(xs[1]), float(y), float(altitude_m))]
+    return route
