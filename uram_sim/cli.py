@@ -201,16 +201,21 @@ def cmd_fly(args: argparse.Namespace) -> None:
             print(f"wrote {label} {path}")
 
 
+def _report(text: str, result: dict, json_out: str | None) -> None:
+    """Print a benchmark's table and write its JSON (atomically) if asked."""
+    print(text)
+    if json_out:
+        atomic_write_text(json_out, json.dumps(result, indent=1) + "\n")
+        print(f"wrote {json_out}")
+
+
 def cmd_bench_sim(args: argparse.Namespace) -> None:
     from uram_sim.bench.sim_speed import SimBenchConfig, run_sim_benchmark, sim_benchmark_markdown
 
     city, _ = load_source(args.city)
     result = run_sim_benchmark(city, SimBenchConfig(laps=args.laps, repeats=args.repeats))
     text = sim_benchmark_markdown(result)
-    print(text)
-    if args.json_out:
-        atomic_write_text(args.json_out, json.dumps(result, indent=1) + "\n")
-        print(f"wrote {args.json_out}")
+    _report(text, result, args.json_out)
     if args.markdown_out:
         atomic_write_text(args.markdown_out, text + "\n")
         print(f"wrote {args.markdown_out}")
@@ -275,11 +280,7 @@ def cmd_bench_radio(args: argparse.Namespace) -> None:
 
     city, _ = load_source(args.city)
     result = run_radio_benchmark(city, samples_per_tx=int(args.samples), tx_count=args.tx)
-    text = radio_benchmark_markdown(result)
-    print(text)
-    if args.json_out:
-        atomic_write_text(args.json_out, json.dumps(result, indent=1) + "\n")
-        print(f"wrote {args.json_out}")
+    _report(radio_benchmark_markdown(result), result, args.json_out)
 
 
 def cmd_train_recon(args: argparse.Namespace) -> None:
@@ -355,10 +356,7 @@ def cmd_bench_env(args: argparse.Namespace) -> None:
 
     cfg = RadioMappingConfig(dataset=args.dataset, split=args.split, reconstructor=args.reconstructor)
     result = run_env_benchmark(cfg, steps=args.steps)
-    print(env_benchmark_markdown(result))
-    if args.json_out:
-        atomic_write_text(args.json_out, json.dumps(result, indent=1) + "\n")
-        print(f"wrote {args.json_out}")
+    _report(env_benchmark_markdown(result), result, args.json_out)
 
 
 def cmd_train_policy(args: argparse.Namespace) -> None:
