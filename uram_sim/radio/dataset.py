@@ -592,6 +592,12 @@ radio-map reconstruction (the 3D-URAM setting). Built with `uram-sim dataset bui
 
 The half-budget figures compare two estimates with half the rays each; the shipped
 field uses all of them, so its run-to-run difference is about 1/√2 of these.
+
+Choices, measured in the experiments below (`scripts/radio_experiments.py`): brick roofs
+instead of all-concrete change the fields by less than the Monte Carlo noise and are
+kept because the paper specifies them; diffuse reflection (scattering coefficient 0.3)
+fills about a fifth of the no-ray cells but raises the run-to-run noise at the same ray
+budget and costs about 20 % more, so it is off.
 {extra_sections}
 ## Sources and attribution
 Real scenes are tiles of the city scenes that ship with sionna-rt (Apache-2.0), which
