@@ -234,6 +234,17 @@ def cmd_dataset_build(args: argparse.Namespace) -> None:
         }
         cfg = replace(cfg, quality=quality)
     folder = Path(args.out_dir) if args.out_dir else None
+    from uram_sim.radio.dataset import DATASETS_DIR, load_manifest
+
+    existing = (folder or DATASETS_DIR / cfg.name) / "manifest.json"
+    if args.samples and existing.is_file():
+        planned = {s["samples_per_tx"] for s in load_manifest(existing.parent)["scenes"]}
+        if planned != {int(args.samples)}:
+            raise UsageError(
+                f"{existing.parent} was planned with {sorted(planned)} rays per transmitter; a build "
+                f"cannot change that (--samples {args.samples:g}). Build a new dataset with --name "
+                "or --out-dir, or leave --samples out to continue this one"
+            )
     manifest = build_dataset(
         cfg,
         folder,
