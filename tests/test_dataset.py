@@ -117,3 +117,8 @@ def test_build_on_a_local_ray_instance(tmp_path):
         ray.shutdown()
     lines = verify_dataset(tmp_path / "micro")
     assert "2 shards verified" in lines[0]
+
+
+def test_a_build_cannot_change_the_ray_budget(capsys):
+    assert main(["dataset", "build", "--name", "fixture", "--samples", "1e6"]) == 2
+    assert "planned with [200000] rays" in capsys.readouterr().err
