@@ -6,7 +6,7 @@ from shapely.geometry import box
 
 from uram_sim.city import Building, City
 from uram_sim.sim.controller import GeometricController
-from uram_sim.sim.flight import DroneSim, Outcome, SpeedProfile, TrackerConfig, distance_to_segment
+from uram_sim.sim.flight import DroneSim, Outcome, SpeedProfile, TrackerConfig
 from uram_sim.sim.quadrotor import QuadrotorParams
 from uram_sim.sim.scene import compile_scene
 
@@ -16,37 +16,22 @@ def open_scene():
     return compile_scene(City("open", (0, 0, 400, 400), ()))
 
 
-def test_tracks_20_random_segments_at_10_mps(open_scene):
-    rng = np.random.default_rng(7)
-    sim = DroneSim(open_scene, TrackerConfig(max_speed_mps=10.0), camera=False)
-    sim.reset((200, 200, 40))
-    rms, arrivals, peak_speed = [], [], 0.0
-    while len(rms) < 20:
-        a = sim.position_m
-        d = rng.normal(size=3)
-        d[2] *= 0.3
-        b = a + d / np.linalg.norm(d) * rng.uniform(20, 150)
-        if not (20 < b[0] < 380 and 20 < b[1] < 380 and 10 < b[2] < 80):
-            continue
-        r = sim.fly_to(b)
-        assert r.outcome is Outcome.ARRIVED
-        dist = distance_to_segment(r.trajectory.pos_m, a, b)
-        rms.append(np.sqrt(np.mean(dist**2)))
-        arrivals.append(np.linalg.norm(r.trajectory.pos_m[-1] - b))
-        peak_speed = max(peak_speed, np.linalg.norm(r.trajectory.vel_mps, axis=1).max())
-    assert max(rms) <= 0.5
-    assert max(arrivals) <= 0.5
-    assert 9.5 < peak_speed < 10.5  # it really flew at 10 m/s
+def test_tracks_20_random_segments_at_10_mps_and_hovers_still():
+    from uram_sim.bench.flight_checks import tracking
+
+    figures = tracking(seed=7, segments=20)
+    assert figures["rms_max_m"] <= 0.5
+    assert figures["arrival_max_m"] <= 0.5
+    assert 9.5 < figures["peak_speed_mps"] < 10.5  # it really flew at 10 m/s
+    assert figures["hover_drift_10s_m"] < 0.1
 
 
-def test_hover_after_a_flight_drifts_less_than_10_cm(open_scene):
+def test_hover_lasts_its_duration(open_scene):
     sim = DroneSim(open_scene, camera=False)
     sim.reset((100, 100, 30))
     assert sim.fly_to((160, 140, 45)).outcome is Outcome.ARRIVED
-    start = sim.position_m
     r = sim.hover(10.0)
     assert r.sim_time_s == pytest.approx(10.0, abs=0.02)
-    assert np.linalg.norm(r.trajectory.pos_m - start, axis=1).max() < 0.1
 
 
 def test_flying_through_a_building_is_a_crash_not_an_exception():

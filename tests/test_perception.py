@@ -2,17 +2,15 @@
 
 import numpy as np
 import pytest
-from scipy import ndimage
 from shapely.geometry import box
 
 from uram_sim.city import Building, City, GridSpec, ProceduralCityConfig, generate_city
-from uram_sim.city.raster import rasterize_city
 from uram_sim.mapping.heightmap import HeightMapFusion
 from uram_sim.mapping.occupancy import FREE, OCCUPIED, UNKNOWN, OccupancyMap, VoxelGrid
 from uram_sim.mapping.surfaces import frame_surfaces
 from uram_sim.sim.camera import GLDepthCamera, RayCastDepthCamera, make_depth_camera
-from uram_sim.sim.flight import DroneSim, Outcome, boustrophedon
-from uram_sim.sim.scene import BUILDING_GEOM_PREFIX, DepthCameraConfig, SceneConfig, compile_scene
+from uram_sim.sim.flight import DroneSim
+from uram_sim.sim.scene import BUILDING_GEOM_PREFIX, DepthCameraConfig, compile_scene
 
 
 @pytest.fixture(scope="module")
@@ -71,26 +69,13 @@ def test_explicit_gl_backend_errors_clearly_when_mujoco_uses_another(monkeypatch
     assert isinstance(make_depth_camera(downtown, DepthCameraConfig(backend="auto")), RayCastDepthCamera)
 
 
-def _survey(scene, altitude, spacing=40.0):
-    sim = DroneSim(scene, camera=RayCastDepthCamera(scene, scene.config.camera))
-    route = boustrophedon(scene.city.extent_m, altitude, spacing)
-    sim.reset(route[0])
-    result = sim.fly_waypoints(route[1:])
-    assert result.outcome is Outcome.ARRIVED
-    return sim, result.frames
+def test_fused_height_map_matches_the_truth_away_from_edges_and_depth_backends_agree():
+    from uram_sim.bench.flight_checks import perception
 
-
-def test_fused_height_map_matches_the_truth_away_from_edges(downtown):
-    top = max(b.height_m for b in downtown.city.buildings)
-    _, frames = _survey(downtown, top + 15)
-    grid = GridSpec()
-    fusion = HeightMapFusion(grid)
-    fusion.fuse_all(frames)
-    truth = rasterize_city(downtown.boxes, grid)
-    interior = (ndimage.maximum_filter(truth.height_m, 3) - ndimage.minimum_filter(truth.height_m, 3)) < 1e-6
-    cells = fusion.observed & interior
-    assert fusion.observed.mean() > 0.8 and cells.sum() > 500
-    assert (np.abs(fusion.height_m - truth.height_m)[cells] <= 0.5).mean() >= 0.95
+    figures = perception()
+    assert figures["observed_fraction"] > 0.8 and figures["interior_observed_cells"] > 500
+    assert figures["height_within_0.5m"] >= 0.95
+    assert figures["gl_vs_raycast_median_cm"] < 1.0
 
 
 def test_observed_area_grows_with_altitude():
@@ -140,26 +125,8 @@ def test_space_above_a_wall_hit_stays_unknown():
 
 
 def test_accepted_segments_in_a_dense_tile_never_crash():
-    from uram_sim.city.sionna_scenes import import_sionna_scene
-    from uram_sim.city.tiling import tile_city
+    from uram_sim.bench.flight_checks import safety
 
-    munich, _ = import_sionna_scene("munich")
-    tile = next(t for t in tile_city(munich).tiles if t.name == "munich_r02_c03")
-    assert sum(b.area_m2 for b in tile.buildings) / tile.area_m2 > 0.45  # dense
-    scene = compile_scene(tile, config=SceneConfig())
-    sim, frames = _survey(scene, max(b.height_m for b in tile.buildings) + 15)
-    occ = OccupancyMap(VoxelGrid.covering(tile.extent_m, 120.0))
-    occ.fuse_all(frames, range_m=150)
-    rng = np.random.default_rng(1)
-    accepted = crashed = 0
-    while accepted < 100:
-        a = np.array([rng.uniform(0, 200), rng.uniform(0, 200), rng.uniform(10, 40)])
-        d = rng.normal(size=3)
-        d[2] *= 0.2
-        b = a + d / np.linalg.norm(d) * rng.uniform(20, 100)
-        if not occ.segment_is_free(a, b, margin_m=1.5):
-            continue
-        accepted += 1
-        sim.reset(a)
-        crashed += sim.fly_to(b).outcome is not Outcome.ARRIVED
-    assert crashed == 0
+    figures = safety(segments=100, seed=1)
+    assert figures["built_fraction"] > 0.45  # dense
+    assert figures["accepted"] == 100 and figures["crashed"] == 0
