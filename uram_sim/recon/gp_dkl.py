@@ -12,7 +12,6 @@ the GP; the hyperparameters stay as pretrained.
 
 from __future__ import annotations
 
-import io
 import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -22,9 +21,9 @@ import numpy as np
 import torch
 from torch import nn
 
-from uram_sim.fileio import atomic_open
 from uram_sim.recon.belief import HEIGHT_SCALE_M, Belief, Observation
 from uram_sim.recon.registry import register_reconstructor
+from uram_sim.recon.storage import save_torch
 
 DEFAULT_MODEL = Path(__file__).resolve().parents[2] / "agents" / "gp_dkl" / "model.pt"
 
@@ -169,10 +168,7 @@ def pretrain_gp_dkl(maps: Any, grid: Any, config: DKLConfig | None = None, progr
 
 
 def save_gp_dkl(model: GPDKL, path: str | Path, stats: dict[str, Any] | None = None) -> None:
-    buffer = io.BytesIO()
-    torch.save({"state_dict": model.state_dict(), "config": asdict(model.config), "stats": stats or {}}, buffer)
-    with atomic_open(path, "wb") as f:
-        f.write(buffer.getvalue())
+    save_torch({"state_dict": model.state_dict(), "config": asdict(model.config), "stats": stats or {}}, path)
 
 
 @register_reconstructor("gp_dkl")

@@ -15,7 +15,6 @@ scaled to this CPU (128…1024 channels in the reference; ``width`` … ``8·wid
 
 from __future__ import annotations
 
-import io
 import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -26,9 +25,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from uram_sim.fileio import atomic_open
 from uram_sim.recon.belief import HEIGHT_SCALE_M, Belief, Observation
 from uram_sim.recon.registry import register_reconstructor
+from uram_sim.recon.storage import save_torch
 
 DEFAULT_MODEL = Path(__file__).resolve().parents[2] / "agents" / "spectrum_surveying" / "model.pt"
 
@@ -198,7 +197,7 @@ def train_spectrum_surveying(
                 mean, std = net(xs)
                 if cfg.loss == "reference":
                     loss = reference_loss(
-                        mean, std, target, x[:, : cfg.layers * 2][:, cfg.layers :], valid, alpha, cfg.sample_scaling
+                        mean, std, target, x[:, cfg.layers : 2 * cfg.layers], valid, alpha, cfg.sample_scaling
                     )
                 else:
                     loss = gaussian_nll(mean, 2 * torch.log(std), target, valid)
@@ -214,10 +213,7 @@ def train_spectrum_surveying(
 
 
 def save_spectrum_surveying(net: SpectrumSurveyingNet, path: str | Path, stats: dict[str, Any] | None = None) -> None:
-    buffer = io.BytesIO()
-    torch.save({"state_dict": net.state_dict(), "config": asdict(net.config), "stats": stats or {}}, buffer)
-    with atomic_open(path, "wb") as f:
-        f.write(buffer.getvalue())
+    save_torch({"state_dict": net.state_dict(), "config": asdict(net.config), "stats": stats or {}}, path)
 
 
 @register_reconstructor("spectrum_surveying")

@@ -14,7 +14,6 @@ last one. ``log.csv`` gets one row per epoch.
 from __future__ import annotations
 
 import csv
-import io
 import json
 import math
 import time
@@ -34,6 +33,7 @@ from uram_sim.radio.dataset import dataset_dir, load_manifest
 from uram_sim.radio.field import CLIP_DB, grid_from_doc, load_shard, normalize_gain_db, valid_cells
 from uram_sim.recon.belief import HEIGHT_SCALE_M
 from uram_sim.recon.masks import block_geometry_mask, iid_radio_mask, trajectory_radio_mask
+from uram_sim.recon.storage import save_torch
 from uram_sim.recon.unet import BayesianUNet, UNetConfig, gaussian_nll
 
 
@@ -238,8 +238,7 @@ def train_bayes_unet(cfg: TrainConfig, resume: bool = True, progress: bool = Tru
             row |= _validate(model, val, cfg, grid, keep)
         rows.append(row)
         _write_log(log_path, rows)
-        buffer = io.BytesIO()
-        torch.save(
+        save_torch(
             {
                 "model": model.state_dict(),
                 "optimizer": opt.state_dict(),
@@ -247,10 +246,8 @@ def train_bayes_unet(cfg: TrainConfig, resume: bool = True, progress: bool = Tru
                 "rng": rng,
                 "config": _config_doc(cfg),
             },
-            buffer,
+            ckpt_path,
         )
-        with atomic_open(ckpt_path, "wb") as f:
-            f.write(buffer.getvalue())
     eta, stats = calibrate_eta(model, val if len(val.target) else train, cfg, grid)
     save_model(
         model,
@@ -296,8 +293,7 @@ def _write_log(path: Path, rows: list[dict[str, Any]]) -> None:
 
 def save_model(model: BayesianUNet, path: Path, eta: float, cfg: TrainConfig, stats: dict[str, Any]) -> None:
     """Weights, architecture, η and the training statistics in one file (atomically)."""
-    buffer = io.BytesIO()
-    torch.save(
+    save_torch(
         {
             "state_dict": model.state_dict(),
             "unet": asdict(cfg.unet),
@@ -306,7 +302,5 @@ def save_model(model: BayesianUNet, path: Path, eta: float, cfg: TrainConfig, st
             "stats": stats,
             "train_config": _config_doc(cfg),
         },
-        buffer,
+        path,
     )
-    with atomic_open(path, "wb") as f:
-        f.write(buffer.getvalue())
