@@ -33,17 +33,6 @@ def test_import_osm_writes_city_tiles_and_summary(tmp_path, helsinki_pbf, capsys
     assert "building ways: 433" in summary and "OpenStreetMap contributors" in summary
 
 
-def test_demo_writes_its_files(tmp_path, capsys):
-    import json
-
-    assert main(["demo", "--out-dir", str(tmp_path)]) == 0
-    assert (tmp_path / "city.png").stat().st_size > 10_000
-    assert load_city(tmp_path / "city.json").buildings
-    flight = json.loads((tmp_path / "flight.json").read_text())
-    assert flight["outcome"] == "arrived" and flight["observed_cells_fraction"] > 0.5
-    assert (tmp_path / "flight.mp4").stat().st_size > 10_000
-
-
 @pytest.mark.parametrize(
     ("argv", "message"),
     [

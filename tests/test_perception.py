@@ -122,6 +122,12 @@ def test_space_above_a_wall_hit_stays_unknown():
     # tall column over seen ground is free above the drone (2.5D), the tower's is not
     assert occ.segment_is_free(np.array([40, 50, 15]), np.array([40, 50, 45]))
     assert not occ.segment_is_free(np.array([45, 50, 45]), np.array([65, 50, 45]))
+    # a drone that finds itself within the margin of the wall may leave it, never approach it
+    near_wall = np.array([[53.0, 50.0, 15.0]] * 2)
+    away, toward = np.array([[40.0, 50.0, 15.0]]), np.array([[56.0, 50.0, 15.0]])
+    targets = np.vstack([away, toward])
+    assert not occ.segments_are_free(near_wall, targets, 1.5).any()
+    assert occ.segments_are_free(near_wall, targets, 1.5, escape_m=4.0).tolist() == [True, False]
 
 
 def test_accepted_segments_in_a_dense_tile_never_crash():

@@ -10,3 +10,4 @@ def test_readme_python_example_runs():
     namespace: dict = {}
     exec(compile(code, "README.md", "exec"), namespace)
     assert namespace["info"]["distance_m"] > 0
+    assert namespace["result"].distance_m <= 500.0 + 1e-6 and namespace["result"].steps > 0

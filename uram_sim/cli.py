@@ -8,12 +8,12 @@ import math
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from uram_sim.city.cityfile import save_city
 from uram_sim.city.cuboids import cuboid_city
-from uram_sim.city.grid import GridSpec
 from uram_sim.city.mesh import MESH_FORMATS, export_city_meshes
 from uram_sim.city.model import City, CityError
 from uram_sim.city.procedural import STYLE_NAMES, ProceduralCityConfig, generate_city
@@ -397,41 +397,61 @@ def cmd_train_policy(args: argparse.Namespace) -> None:
     )
 
 
-def cmd_demo(args: argparse.Namespace) -> None:
-    from uram_sim.mapping.heightmap import HeightMapFusion
-    from uram_sim.sim.flight import DroneSim
-    from uram_sim.sim.scene import compile_scene
-    from uram_sim.viz.city_plot import plot_city_png
-    from uram_sim.viz.video import write_flight_video
+def _episode_env(args: argparse.Namespace) -> Any:
+    from uram_sim.envs.radio_mapping import RadioMappingConfig
 
-    out = Path(args.out_dir)
-    city = generate_city(ProceduralCityConfig(style="mixed", seed=args.seed))
-    save_city(city, out / "city.json")
-    plot_city_png(city, out / "city.png")
-    print(_city_summary(city))
-    # a short survey above the roofs: the drone flies it in MuJoCo and maps what its camera sees
-    z = max((b.height_m for b in city.buildings), default=0.0) + 10.0
-    route = [(30.0, 30.0, z), (170.0, 40.0, z), (160.0, 170.0, z - 5.0), (40.0, 160.0, z)]
-    scene = compile_scene(city)
-    with DroneSim(scene) as sim:
-        sim.reset(route[0])
-        result = sim.fly_waypoints(route[1:])
-    fusion = HeightMapFusion(GridSpec())
-    fusion.fuse_all(result.frames)
-    result.trajectory.to_csv(out / "trajectory.csv")
-    summary = result.summary() | {
-        "city": city.name,
-        "observed_cells_fraction": round(float(fusion.observed.mean()), 4),
-    }
-    atomic_write_text(out / "flight.json", json.dumps(summary, indent=1) + "\n")
-    write_flight_video(scene, result.trajectory, result.frames, out / "flight.mp4", waypoints_m=np.array(route))
-    print(
-        f"flight {result.outcome.value}: {result.distance_m:.0f} m in {result.sim_time_s:.1f} s simulated "
-        f"({summary['real_time_factor']}x real time), {len(result.frames)} depth frames, "
-        f"{100 * summary['observed_cells_fraction']:.0f} % of the height map observed"
+    return RadioMappingConfig(
+        dataset=args.dataset,
+        split="eval",
+        budget_km=args.budget_km,
+        reconstructor=args.reconstructor,
+        flight_mode=args.flight_mode,
     )
-    for name in ("city.json", "city.png", "trajectory.csv", "flight.json", "flight.mp4"):
-        print(f"wrote {out / name}")
+
+
+def cmd_render(args: argparse.Namespace) -> None:
+    from uram_sim.viz.render import RenderConfig, render_episode
+
+    cfg = RenderConfig(
+        env=_episode_env(args),
+        planner=args.planner,
+        episode=args.episode,
+        seed=args.seed,
+        out_dir=args.out_dir,
+        video=not args.no_video,
+        recording=not args.no_rrd,
+    )
+    render_episode(cfg)
+
+
+def cmd_demo(args: argparse.Namespace) -> None:
+    from uram_sim.viz.render import RenderConfig, render_episode
+
+    render_episode(RenderConfig(env=_episode_env(args), planner=args.planner, seed=args.seed, out_dir=args.out_dir))
+
+
+def cmd_bench_closed_loop(args: argparse.Namespace) -> None:
+    from uram_sim.bench.closed_loop import ClosedLoopConfig, run_closed_loop
+    from uram_sim.envs.radio_mapping import RadioMappingConfig
+
+    cfg = ClosedLoopConfig(
+        dataset=args.dataset,
+        reconstructors=tuple(args.reconstructors.split(",")),
+        planners=tuple(args.planners.split(",")),
+        budgets_km=tuple(float(b) for b in args.budgets_km.split(",")),
+        scenes=args.scenes,
+        tx_per_scene=args.tx_per_scene,
+        env=RadioMappingConfig(dataset=args.dataset, split="eval", flight_mode=args.flight_mode),
+        out_dir=args.out_dir,
+        workers=args.workers,
+        executor=args.executor,
+    )
+    summary = run_closed_loop(cfg)
+    print((Path(args.out_dir) / "table.md").read_text(encoding="utf-8"))
+    print(
+        f"{summary['episodes']} episodes ({summary['crashes']} crashes, {summary['over_budget']} over budget); "
+        f"reports in {args.out_dir}/"
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -599,10 +619,41 @@ def build_parser() -> argparse.ArgumentParser:
     tpol.add_argument("--restart", action="store_true")
     tpol.set_defaults(func=cmd_train_policy)
 
-    demo = verbs.add_parser("demo", help="the main job on the embedded default")
+    def episode_args(p: argparse.ArgumentParser, planner: str, reconstructor: str, dataset: str) -> None:
+        p.add_argument("--dataset", default=dataset)
+        p.add_argument("--planner", default=planner, help="registered planner (ppo = the trained policy)")
+        p.add_argument("--reconstructor", default=reconstructor, help="registered reconstructor")
+        p.add_argument("--budget-km", type=_positive, default=1.0)
+        p.add_argument("--flight-mode", choices=("mujoco", "kinematic"), default="mujoco")
+        p.add_argument("--seed", type=int, default=0, help="episode seed when the split has no fixed episodes")
+
+    render = verbs.add_parser("render", help="fly one closed-loop episode to an MP4, a Rerun .rrd and a summary")
+    episode_args(render, "ppo", "bayes_unet", "uram-150")
+    render.add_argument("--episode", help="closed-loop episode id of the manifest (default: the first)")
+    render.add_argument("--out-dir", default="render-output")
+    render.add_argument("--no-video", action="store_true")
+    render.add_argument("--no-rrd", action="store_true")
+    render.set_defaults(func=cmd_render)
+
+    demo = verbs.add_parser(
+        "demo", help="one closed-loop episode with the trained policy and the Bayesian UNet (MP4, .rrd, summary)"
+    )
+    episode_args(demo, "ppo", "bayes_unet", "uram-150")
     demo.add_argument("--out-dir", default="demo-output")
-    demo.add_argument("--seed", type=int, default=0)
     demo.set_defaults(func=cmd_demo)
+
+    bcl = bench.add_parser("closed-loop", help="reconstructors × planners × budgets on the test episodes (resumable)")
+    bcl.add_argument("--dataset", default="uram-150")
+    bcl.add_argument("--reconstructors", default="bayes_unet,spectrum_surveying,gp_dkl")
+    bcl.add_argument("--planners", default="ppo,cmaes,mcts,random,greedy", help="the first is the paired reference")
+    bcl.add_argument("--budgets-km", default="1,2,4")
+    bcl.add_argument("--scenes", type=int, help="use the first N evaluation scenes (default: all)")
+    bcl.add_argument("--tx-per-scene", type=int, help="episodes per scene (default: all)")
+    bcl.add_argument("--flight-mode", choices=("mujoco", "kinematic"), default="mujoco")
+    bcl.add_argument("--workers", type=int, default=2)
+    bcl.add_argument("--executor", choices=("local", "ray"), default="local")
+    bcl.add_argument("--out-dir", default="bench-closed-loop")
+    bcl.set_defaults(func=cmd_bench_closed_loop)
     return parser
 
 

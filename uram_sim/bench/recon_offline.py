@@ -13,7 +13,6 @@ of one belief update.
 
 from __future__ import annotations
 
-import csv
 import io
 import time
 from collections import defaultdict
@@ -25,7 +24,7 @@ from typing import Any
 import numpy as np
 from scipy import stats as sps
 
-from uram_sim.fileio import atomic_write_bytes, atomic_write_text
+from uram_sim.fileio import atomic_write_bytes, atomic_write_csv, atomic_write_text
 from uram_sim.radio.field import CLIP_DB
 from uram_sim.recon.belief import Observation
 from uram_sim.recon.masks import block_geometry_mask, iid_radio_mask, trajectory_radio_mask
@@ -186,11 +185,7 @@ def write_outputs(rows: Sequence[dict[str, Any]], out_dir: str | Path) -> list[P
     summary = summarize(rows)
     paths = []
     for name, data in (("rows.csv", rows), ("summary.csv", summary)):
-        buffer = io.StringIO()
-        writer = csv.DictWriter(buffer, fieldnames=list(data[0]) if data else [])
-        writer.writeheader()
-        writer.writerows(data)
-        atomic_write_text(out / name, buffer.getvalue())
+        atomic_write_csv(out / name, data)
         paths.append(out / name)
     atomic_write_text(out / "summary.md", markdown_table(summary) + "\n")
     paths.append(out / "summary.md")

@@ -192,14 +192,21 @@ class RadioMappingEnv(gym.Env):
         super().reset(seed=seed)
         rng = self.np_random
         options = options or {}
-        if "episode" in options:
-            ep = next(e for e in self.episodes if e["id"] == options["episode"])
+        episode_id = options.get("episode")
+        if episode_id is not None:
+            ep = next((e for e in self.episodes if e["id"] == episode_id), None)
+            if ep is None:
+                raise ValueError(
+                    f"no episode {episode_id!r} among the {len(self.episodes)} closed-loop episodes of split "
+                    f"{self.config.split!r}; the manifest lists them under 'episodes'"
+                )
             scene_id, tx, start = ep["scene"], ep["tx"], np.array(ep["start_m"], float)
         else:
             entry = self.scenes[int(rng.integers(len(self.scenes)))]
             scene_id, tx = entry["id"], int(rng.integers(entry["tx_done"]))
             start = None
         self.scene = self._load(scene_id)
+        self.tx, self.episode_id = tx, episode_id
         if start is None:
             start = np.array(
                 start_position(self.scene.city, int(rng.integers(2**31 - 1)), self.config.start_altitude_m)
@@ -221,6 +228,7 @@ class RadioMappingEnv(gym.Env):
         self.samples: list[Measurements] = []
         self.budget_left_m = self.config.budget_km * 1000.0
         self.flown_m, self.steps, self.crashed = 0.0, 0, False
+        self.last_trajectory = Trajectory.empty()
         self._fuse([self._sim.camera.capture(self._sim.data, 0.0)])
         self.samples.append(self.scanner.sample(np.array([0.0, 1e-6]), np.stack([start, start])))
         self._update_belief()
@@ -256,6 +264,7 @@ class RadioMappingEnv(gym.Env):
         self.timings["camera"] += sim.camera_seconds - cam0
         self.timings["flight"] += (t1 - t0) - (sim.camera_seconds - cam0)
         traj = _cut(traj, self.budget_left_m)
+        self.last_trajectory = traj
         flown = traj.distance_m
         self.flown_m += flown
         self.budget_left_m = max(0.0, self.budget_left_m - flown)
@@ -286,6 +295,11 @@ class RadioMappingEnv(gym.Env):
         stuck = not self.candidates.valid.any()
         return self._obs(), float(reward), bool(exhausted or stuck), False, self._info(stuck=stuck)
 
+    @property
+    def position_m(self) -> np.ndarray:
+        """The drone's position [m] (3,)."""
+        return self._sim.position_m.copy()
+
     def planner_input(self) -> PlannerInput:
         """The current state as the non-learned planners see it."""
         return PlannerInput(
@@ -299,6 +313,7 @@ class RadioMappingEnv(gym.Env):
             occupancy=self.occupancy,
             prm_radius_m=self.config.radius_m,
             altitude_band_m=self.config.altitude_band_m,
+            observation=self._obs(),
         )
 
     def action_masks(self) -> np.ndarray:

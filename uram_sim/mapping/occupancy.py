@@ -190,18 +190,32 @@ class OccupancyMap:
             self.segments_are_free(np.asarray(start_m, float)[None], np.asarray(end_m, float)[None], margin_m)[0]
         )
 
-    def segments_are_free(self, starts_m: np.ndarray, ends_m: np.ndarray, margin_m: float = 1.5) -> np.ndarray:
-        """Vectorised :meth:`segment_is_free` for ``(N, 3)`` starts and ends; returns ``(N,)`` bools."""
+    def segments_are_free(
+        self, starts_m: np.ndarray, ends_m: np.ndarray, margin_m: float = 1.5, escape_m: float = 0.0
+    ) -> np.ndarray:
+        """Vectorised :meth:`segment_is_free` for ``(N, 3)`` starts and ends; returns ``(N,)`` bools.
+
+        Args:
+            starts_m, ends_m: Segment ends [m].
+            margin_m: Clearance from everything not known free [m].
+            escape_m: Within this distance of its start a segment only needs known-free voxels,
+                not the margin [m]. A drone that finds itself near an obstacle it had not seen
+                can then still fly away from it; it can never fly into it.
+        """
         safe = self.safe_voxels(margin_m)
+        free = self.state == FREE
         starts, ends = np.asarray(starts_m, float), np.asarray(ends_m, float)
         length = np.linalg.norm(ends - starts, axis=1)
         n = max(2, int(np.ceil(length.max(initial=0.0) / (0.5 * self.grid.voxel_m))) + 1)
         frac = np.linspace(0.0, 1.0, n)
         samples = starts[:, None, :] + (ends - starts)[:, None, :] * frac[None, :, None]
+        near_start = (length[:, None] * frac[None, :] <= escape_m).reshape(-1)
         idx, inside = self.grid.index(samples.reshape(-1, 3))
         ok = inside.copy()
         ii = idx[inside]
-        ok[inside] = safe[ii[:, 0], ii[:, 1], ii[:, 2]]
+        ok[inside] = np.where(
+            near_start[inside], free[ii[:, 0], ii[:, 1], ii[:, 2]], safe[ii[:, 0], ii[:, 1], ii[:, 2]]
+        )
         return ok.reshape(len(starts), n).all(axis=1)
 
     def counts(self) -> dict[str, int]:

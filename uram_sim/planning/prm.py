@@ -3,7 +3,8 @@
 At each decision step ``m`` candidates are drawn uniformly in the ball of radius R around
 the drone, inside the altitude band and the scene, and each is accepted only if the
 straight segment to it passes the occupancy check with the safety margin (known-free
-space only). Draws are retried a bounded number of times; rows that could not be filled
+space only; near the drone without the margin, so that it can leave an obstacle it has
+just discovered). Draws are retried a bounded number of times; rows that could not be filled
 are marked invalid, never silently replaced.
 """
 
@@ -28,6 +29,8 @@ class PRMConfig:
         min_distance_m: Candidates nearer than this to the drone are rejected [m].
         tries_per_candidate: Draws per candidate before a row is left invalid.
         edge_margin_m: Least distance to the scene's edge [m].
+        escape_m: Near the drone (within this distance) a segment needs known-free voxels but
+            not the margin, so a drone that finds itself near a newly seen obstacle can leave [m].
     """
 
     candidates: int = 16
@@ -37,6 +40,7 @@ class PRMConfig:
     min_distance_m: float = 5.0
     tries_per_candidate: int = 20
     edge_margin_m: float = 2.0
+    escape_m: float = 4.0
 
     def __post_init__(self) -> None:
         if self.candidates < 1 or not self.radius_m > self.min_distance_m:
@@ -85,7 +89,7 @@ def sample_candidates(
     )
     pts = pts[inside]
     ok = (
-        occupancy.segments_are_free(np.broadcast_to(pos, pts.shape), pts, cfg.margin_m)
+        occupancy.segments_are_free(np.broadcast_to(pos, pts.shape), pts, cfg.margin_m, cfg.escape_m)
         if len(pts)
         else np.zeros(0, bool)
     )

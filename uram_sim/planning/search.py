@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from uram_sim.city.grid import GridSpec
-from uram_sim.planning.planners import PlannerInput, _check
+from uram_sim.planning.planners import PlannerInput, register_planner, valid_choices
 from uram_sim.planning.prm import PRMConfig, sample_candidates
 
 
@@ -63,6 +63,7 @@ def _path_length(path: np.ndarray) -> float:
     return float(np.linalg.norm(np.diff(path, axis=0), axis=1).sum())
 
 
+@register_planner("cmaes")
 @dataclass
 class CMAESPlanner:
     """CMA-ES over a short horizon of waypoints on the current belief, receding horizon.
@@ -98,7 +99,7 @@ class CMAESPlanner:
     def choose(self, state: PlannerInput) -> int:
         import cma
 
-        idx = _check(state)
+        idx = valid_choices(state)
         cells = self.surrogate.cell_points(state.grid)
         u0 = state.uncertainty.reshape(-1)
         total = u0.sum()
@@ -151,6 +152,7 @@ class _Node:
     edge_reward: float = 0.0  # surrogate reduction of Σ on the edge into this node
 
 
+@register_planner("mcts")
 @dataclass
 class MCTSPlanner:
     """UCT over the candidate graph with belief-surrogate rollouts.
@@ -181,7 +183,7 @@ class MCTSPlanner:
         self.rng = np.random.default_rng(seed)
 
     def choose(self, state: PlannerInput) -> int:
-        idx = _check(state)
+        idx = valid_choices(state)
         if len(idx) == 1 or state.occupancy is None:
             return int(idx[0]) if len(idx) == 1 else int(self.rng.choice(idx))
         cells = self.surrogate.cell_points(state.grid)

@@ -20,7 +20,9 @@ from typing import Any
 import numpy as np
 
 from uram_sim.envs.radio_mapping import RadioMappingConfig, RadioMappingEnv
-from uram_sim.fileio import atomic_open, atomic_write_bytes, atomic_write_text
+from uram_sim.envs.rollout import run_episode
+from uram_sim.fileio import atomic_write_bytes, atomic_write_csv, atomic_write_text
+from uram_sim.policy.planner import PolicyPlanner
 
 
 @dataclass(frozen=True)
@@ -82,23 +84,15 @@ def _make_env(cfg: RadioMappingConfig, seed: int):
 def evaluate_policy(model: Any, cfg: RadioMappingConfig, episodes: list[dict[str, Any]]) -> dict[str, float]:
     """Mean final RMSE, Σ and crash share of ``model`` on fixed closed-loop episodes."""
     env = RadioMappingEnv(cfg)
-    rmse, sigma, crashes = [], [], 0
-    for ep in episodes:
-        obs, info = env.reset(seed=ep["seed"], options={"episode": ep["id"]})
-        done = False
-        while not done:
-            action, _ = model.predict(obs, deterministic=True)
-            obs, _, term, trunc, info = env.step(int(action))
-            done = term or trunc
-        rmse.append(info["rmse"])
-        sigma.append(info["sigma"])
-        crashes += int(info["crashed"])
+    planner = PolicyPlanner(model=model)
+    results = [run_episode(env, planner, seed=ep["seed"], episode=ep["id"]) for ep in episodes]
     env.close()
+    rmse = [r.rmse for r in results]
     return {
         "eval_rmse": float(np.mean(rmse)),
         "eval_rmse_std": float(np.std(rmse)),
-        "eval_sigma": float(np.mean(sigma)),
-        "eval_crash_share": crashes / max(1, len(episodes)),
+        "eval_sigma": float(np.mean([r.sigma for r in results])),
+        "eval_crash_share": sum(r.crashed for r in results) / max(1, len(results)),
     }
 
 
@@ -165,17 +159,21 @@ def train_policy(cfg: PPOConfig, resume: bool = True) -> dict[str, Any]:
     if remaining:
         model.learn(total_timesteps=remaining, callback=Periodic(), reset_num_timesteps=False)
     evals.append({"step": model.num_timesteps, **evaluate_policy(model, eval_cfg, held_out)})
-    _save(model, out, evals, progress)
+    _save(model, out, evals, progress, final=True)
     venv.close()
     return evals[-1]
 
 
-def _save(model: Any, out: Path, evals: list[dict[str, Any]], progress: list[dict[str, Any]]) -> None:
+def _save(
+    model: Any, out: Path, evals: list[dict[str, Any]], progress: list[dict[str, Any]], final: bool = False
+) -> None:
     buffer = io.BytesIO()
     model.save(buffer)
     atomic_write_bytes(out / "checkpoint.zip", buffer.getvalue())
-    _write_csv(out / "eval.csv", evals)
-    _write_csv(out / "progress.csv", progress)
+    if final:  # the shipped policy (what `make_planner("ppo")` loads)
+        atomic_write_bytes(out / "model.zip", buffer.getvalue())
+    atomic_write_csv(out / "eval.csv", evals)
+    atomic_write_csv(out / "progress.csv", progress)
     _plot(out / "learning_curve.png", evals, progress)
 
 
@@ -184,14 +182,6 @@ def _read_csv(path: Path) -> list[dict[str, Any]]:
         return []
     with path.open(newline="") as f:
         return [{k: float(v) if v not in ("", "None") else None for k, v in r.items()} for r in csv.DictReader(f)]
-
-
-def _write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
-    keys = list(dict.fromkeys(k for r in rows for k in r))
-    with atomic_open(path, "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=keys)
-        writer.writeheader()
-        writer.writerows(rows)
 
 
 def _plot(path: Path, evals: list[dict[str, Any]], progress: list[dict[str, Any]]) -> None:

@@ -20,7 +20,6 @@ import os
 import time
 from collections import defaultdict
 from collections.abc import Callable, Iterable
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field, replace
 from datetime import UTC, datetime
 from pathlib import Path
@@ -37,6 +36,7 @@ from uram_sim.city.procedural import ProceduralCityConfig, generate_city
 from uram_sim.city.sionna_scenes import import_sionna_scene
 from uram_sim.city.tiling import tile_city
 from uram_sim.fileio import atomic_write_text
+from uram_sim.parallel import run_tasks
 from uram_sim.radio.field import FieldFileError, SceneFields, _grid_doc, grid_from_doc, load_shard, save_shard
 from uram_sim.radio.sionna_backend import RadioConfig, SionnaTracer
 from uram_sim.radio.transmitters import TransmitterConfig, place_transmitters
@@ -421,24 +421,8 @@ def build_dataset(
         )
 
     tasks = [(str(folder), s, manifest["grid"], radio_doc) for s in pending]
-    if executor == "ray":
-        import ray
-
-        if not ray.is_initialized():
-            ray.init(address=os.environ.get("RAY_ADDRESS") or None, include_dashboard=False, log_to_driver=False)
-        remote = ray.remote(build_scene_shard)
-        refs = [remote.remote(*t) for t in tasks]
-        while refs:
-            ready, refs = ray.wait(refs, num_returns=1)
-            record(ray.get(ready[0]))
-    elif workers <= 1:
-        for t in tasks:
-            record(build_scene_shard(*t))
-    else:
-        with ProcessPoolExecutor(max_workers=workers) as pool:
-            futures = [pool.submit(build_scene_shard, *t) for t in tasks]
-            for fut in as_completed(futures):
-                record(fut.result())
+    for result in run_tasks(build_scene_shard, tasks, executor=executor, workers=workers):
+        record(result)
     bar.close()
     write_card(folder, manifest)
     return manifest

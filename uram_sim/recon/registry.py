@@ -19,6 +19,7 @@ from collections.abc import Callable
 from typing import Any, Protocol, runtime_checkable
 
 from uram_sim.recon.belief import Belief, Observation
+from uram_sim.registry import Registry
 
 
 @runtime_checkable
@@ -30,25 +31,22 @@ class Reconstructor(Protocol):
     def reconstruct(self, observation: Observation) -> Belief: ...
 
 
-_REGISTRY: dict[str, Callable[..., Reconstructor]] = {}
+def _load_builtins() -> None:
+    # importing the modules registers them; kept lazy so that torch loads only when needed
+    from uram_sim.recon import baselines, bayes_unet, gp_dkl, spectrum_surveying  # noqa: F401
+
+
+RECONSTRUCTORS = Registry("reconstructor", _load_builtins)
 
 
 def register_reconstructor(name: str) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
     """Class decorator (or decorator of a factory) that registers a reconstructor under ``name``."""
-
-    def wrap(factory: Callable[..., Any]) -> Callable[..., Any]:
-        if name in _REGISTRY and _REGISTRY[name] is not factory:
-            raise ValueError(f"a reconstructor named {name!r} is already registered; pick another name")
-        _REGISTRY[name] = factory
-        return factory
-
-    return wrap
+    return RECONSTRUCTORS.register(name)
 
 
 def available_reconstructors() -> list[str]:
     """Names of the registered reconstructors."""
-    _load_builtins()
-    return sorted(_REGISTRY)
+    return RECONSTRUCTORS.available()
 
 
 def make_reconstructor(name: str, **kwargs: Any) -> Reconstructor:
@@ -57,12 +55,4 @@ def make_reconstructor(name: str, **kwargs: Any) -> Reconstructor:
     Raises:
         KeyError: no such name; the message lists the registered ones.
     """
-    _load_builtins()
-    if name not in _REGISTRY:
-        raise KeyError(f"no reconstructor named {name!r}; registered: {', '.join(sorted(_REGISTRY))}")
-    return _REGISTRY[name](**kwargs)
-
-
-def _load_builtins() -> None:
-    # importing the modules registers them; kept lazy so that torch loads only when needed
-    from uram_sim.recon import baselines, bayes_unet, gp_dkl, spectrum_surveying  # noqa: F401
+    return RECONSTRUCTORS.make(name, **kwargs)

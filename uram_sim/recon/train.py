@@ -28,7 +28,7 @@ from tqdm import tqdm
 from uram_sim.city.cityfile import load_city
 from uram_sim.city.cuboids import cuboid_city
 from uram_sim.city.raster import rasterize_city
-from uram_sim.fileio import atomic_open, atomic_write_text
+from uram_sim.fileio import atomic_write_csv, atomic_write_text
 from uram_sim.radio.dataset import dataset_dir, load_manifest
 from uram_sim.radio.field import CLIP_DB, grid_from_doc, load_shard, normalize_gain_db, valid_cells
 from uram_sim.recon.belief import HEIGHT_SCALE_M
@@ -237,7 +237,7 @@ def train_bayes_unet(cfg: TrainConfig, resume: bool = True, progress: bool = Tru
         if len(val.target):
             row |= _validate(model, val, cfg, grid, keep)
         rows.append(row)
-        _write_log(log_path, rows)
+        atomic_write_csv(log_path, rows)
         save_torch(
             {
                 "model": model.state_dict(),
@@ -279,16 +279,6 @@ def _read_log(path: Path) -> list[dict[str, Any]]:
         return []
     with path.open(newline="") as f:
         return [dict(r) for r in csv.DictReader(f)]
-
-
-def _write_log(path: Path, rows: list[dict[str, Any]]) -> None:
-    keys: list[str] = []
-    for r in rows:
-        keys += [k for k in r if k not in keys]
-    with atomic_open(path, "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=keys)
-        writer.writeheader()
-        writer.writerows(rows)
 
 
 def save_model(model: BayesianUNet, path: Path, eta: float, cfg: TrainConfig, stats: dict[str, Any]) -> None:

@@ -45,7 +45,8 @@ def _inset(image: np.ndarray, picture: np.ndarray, size: int, margin: int = 10) 
     image[margin : margin + size, -margin - size : -margin] = scaled
 
 
-def _add_path(scene: mujoco.MjvScene, points: np.ndarray, rgba: tuple[float, ...], width: float) -> None:
+def add_path(scene: mujoco.MjvScene, points: np.ndarray, rgba: tuple[float, ...], width: float) -> None:
+    """Append a polyline ``(K, 3)`` [m] to a MuJoCo scene as line geoms (until the scene is full)."""
     for a, b in itertools.pairwise(points):
         if scene.ngeom >= scene.maxgeom:
             return
@@ -109,8 +110,8 @@ def write_flight_video(
                     mujoco.mj_forward(model, data)
                     renderer.update_scene(data, camera=CHASE_CAMERA)
                     if waypoints_m is not None and len(waypoints_m) > 1:
-                        _add_path(renderer.scene, np.asarray(waypoints_m, float), (1.0, 1.0, 1.0, 0.6), 2.0)
-                    _add_path(renderer.scene, trajectory.pos_m[: i + 1 : 5], (0.1, 0.9, 1.0, 1.0), 4.0)
+                        add_path(renderer.scene, np.asarray(waypoints_m, float), (1.0, 1.0, 1.0, 0.6), 2.0)
+                    add_path(renderer.scene, trajectory.pos_m[: i + 1 : 5], (0.1, 0.9, 1.0, 1.0), 4.0)
                     image = renderer.render().copy()
                     k = int(np.searchsorted(frame_times, t, side="right")) - 1
                     if k >= 0:

@@ -1,0 +1,127 @@
+"""The closed-loop benchmark, episode rendering and the episode runner, on the fixture dataset."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from uram_sim.bench.closed_loop import ClosedLoopConfig, EpisodeStore, markdown_table, plan_tasks, run_closed_loop
+from uram_sim.envs import RadioMappingConfig, RadioMappingEnv
+from uram_sim.envs.rollout import run_episode
+from uram_sim.planning.planners import available_planners, make_planner
+
+
+def _env(**kw):
+    base = {"dataset": "fixture", "split": "eval", "budget_km": 0.15, "reconstructor": "idw"}
+    return RadioMappingConfig(**(base | kw))
+
+
+def _bench(tmp_path, **kw):
+    base = {
+        "dataset": "fixture",
+        "reconstructors": ("idw",),
+        "planners": ("greedy", "random"),
+        "budgets_km": (0.1, 0.15),
+        "env": _env(flight_mode="kinematic"),
+        "out_dir": str(tmp_path / "bench"),
+        "workers": 1,
+    }
+    return ClosedLoopConfig(**(base | kw))
+
+
+def test_run_episode_records_every_step_within_the_budget():
+    env = RadioMappingEnv(_env())
+    result = run_episode(env, make_planner("greedy"), seed=0, episode=env.episodes[0]["id"], keep_history=True)
+    assert result.scene == env.episodes[0]["scene"] and result.tx == env.episodes[0]["tx"]
+    assert len(result.history) == result.steps == len(result.rmse_per_step) - 1
+    assert result.distance_m <= 150.0 + 1e-6 and result.distance_per_step_m[-1] == pytest.approx(result.distance_m)
+    assert np.all(np.diff(result.distance_per_step_m) > 0)
+    assert result.start_mean is not None and result.history[-1].mean.shape == env.truth.shape
+    assert "history" not in result.row() and json.dumps(result.row())
+    with pytest.raises(ValueError, match="no episode 'nope'"):
+        env.reset(seed=0, options={"episode": "nope"})
+    env.close()
+
+
+def test_closed_loop_writes_the_reports_and_resumes(tmp_path):
+    cfg = _bench(tmp_path)
+    tasks = plan_tasks(cfg)
+    assert len(tasks) == 2 * 2 * 2 and len({t.key for t in tasks}) == len(tasks)  # 2 episodes × 2 planners × 2 budgets
+    summary = run_closed_loop(cfg, progress=False)
+    out = Path(cfg.out_dir)
+    assert summary["episodes"] == 8 and summary["over_budget"] == 0 and summary["crashes"] == 0
+    for name in ("episodes.jsonl", "episodes.csv", "cells.csv", "summary.json", "table.md", "config.json"):
+        assert (out / name).stat().st_size > 0
+    for name in ("rmse_vs_budget.png", "rmse_vs_step.png"):
+        assert (out / name).read_bytes()[:4] == b"\x89PNG"
+    table = (out / "table.md").read_text()
+    assert "| B = 0.1 km | Greedy |" in table and "Paired against `greedy`" in table
+    cells = {(c["budget_km"], c["planner"]): c for c in summary["cells"]}
+    assert cells[(0.1, "greedy")]["episodes"] == 2
+    assert (
+        cells[(0.1, "greedy")]["rmse_best"]
+        <= cells[(0.1, "greedy")]["rmse_avg"]
+        <= cells[(0.1, "greedy")]["rmse_worst"]
+    )
+    # an interrupted store (a torn last line) resumes: the torn episode is flown again, nothing else
+    store = out / "episodes.jsonl"
+    lines = store.read_text().splitlines()
+    store.write_text("\n".join(lines[:-1]) + "\n" + lines[-1][:20])
+    assert len(EpisodeStore(store).rows()) == 7
+    again = run_closed_loop(cfg, progress=False)
+    assert again["episodes"] == 8 and len(store.read_text().splitlines()) == 8
+    flown = {json.loads(x)["key"]: json.loads(x)["rmse"] for x in store.read_text().splitlines()}
+    first = {json.loads(x)["key"]: json.loads(x)["rmse"] for x in lines}
+    assert flown == pytest.approx(first)  # the same episode, flown again, gives the same result
+
+
+def test_closed_loop_in_a_process_pool_matches_one_process(tmp_path):
+    one = run_closed_loop(_bench(tmp_path / "a", budgets_km=(0.1,), planners=("greedy",)), progress=False)
+    two = run_closed_loop(_bench(tmp_path / "b", budgets_km=(0.1,), planners=("greedy",), workers=2), progress=False)
+    assert [c["rmse_avg"] for c in one["cells"]] == pytest.approx([c["rmse_avg"] for c in two["cells"]])
+
+
+def test_closed_loop_rejects_bad_settings(tmp_path):
+    with pytest.raises(ValueError, match="planners is empty"):
+        _bench(tmp_path, planners=())
+    with pytest.raises(ValueError, match="budgets_km must be positive"):
+        _bench(tmp_path, budgets_km=(0.0,))
+    with pytest.raises(ValueError, match="damaged"):
+        store = tmp_path / "s.jsonl"
+        store.write_text('{"a": 1}\nnot json\n{"b": 2}\n')
+        EpisodeStore(store).rows()
+
+
+def test_markdown_table_has_the_papers_layout():
+    cells = [
+        {"budget_km": 1.0, "planner": p, "reconstructor": r, "rmse_best": 0.1, "rmse_avg": 0.2, "rmse_worst": 0.3}
+        for p in ("ppo", "random")
+        for r in ("bayes_unet", "gp_dkl")
+    ]
+    table = markdown_table(cells, ["ppo", "random"], ["gp_dkl", "bayes_unet"])
+    lines = table.splitlines()
+    assert "GP-DKL best / avg / worst | Bayesian UNet best / avg / worst" in lines[0]
+    assert lines[2].startswith("| B = 1 km | Proposed (PPO) | 0.1000 / **0.2000** / 0.3000")
+
+
+def test_the_demo_writes_a_video_a_verified_recording_and_a_summary(tmp_path):
+    from uram_sim.cli import main
+
+    argv = ["demo", "--dataset", "fixture", "--planner", "greedy", "--reconstructor", "idw", "--budget-km", "0.1"]
+    assert main([*argv, "--out-dir", str(tmp_path)]) == 0
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["distance_m"] <= 100.0 + 1e-6 and summary["rmse"] > 0 and summary["planner"] == "greedy"
+    assert (tmp_path / "episode.mp4").stat().st_size > 10_000
+    assert (tmp_path / "belief.png").read_bytes()[:4] == b"\x89PNG"
+    rerun = Path(sys.executable).parent / "rerun"
+    check = subprocess.run([str(rerun), "rrd", "verify", str(tmp_path / "episode.rrd")], capture_output=True, text=True)
+    assert check.returncode == 0, check.stderr
+
+
+def test_planner_registry_lists_the_policy_and_explains_a_missing_one(tmp_path):
+    assert {"random", "greedy", "lawnmower", "cmaes", "mcts", "ppo"} <= set(available_planners())
+    with pytest.raises(FileNotFoundError, match="uram-sim train policy"):
+        make_planner("ppo", path=tmp_path / "none.zip")

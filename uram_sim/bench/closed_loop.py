@@ -1,0 +1,447 @@
+"""The closed-loop benchmark (``../shared/BENCHMARK.md``): reconstructors × planners × budgets.
+
+Every (planner, reconstructor, budget) cell flies the same fixed episodes of the dataset
+manifest (evaluation scenes × transmitters, each with its start pose and seed), each one
+in MuJoCo by default. One row per episode goes to ``episodes.jsonl`` as soon as the episode
+ends, so an interrupted run continues where it stopped (a torn last line is ignored). The
+reports are rewritten from that store at the end:
+
+- ``episodes.csv``: one row per episode;
+- ``cells.csv`` and ``summary.json``: per cell, best / average / worst RMSE (normalised and
+  dB), the mean's 95 % confidence interval, final Σ, crashes, flown distance, steps;
+- ``table.md``: the paper's Table "RMSE for Budgets, Planners, and Reconstructors", then
+  paired differences against the reference planner (same episodes, per episode);
+- ``rmse_vs_budget.png`` and ``rmse_vs_step.png``.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import os
+import time
+from collections import defaultdict
+from collections.abc import Iterable
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from scipy import stats as sps
+from tqdm import tqdm
+
+from uram_sim.envs.radio_mapping import RadioMappingConfig, RadioMappingEnv
+from uram_sim.envs.rollout import run_episode
+from uram_sim.fileio import atomic_write_bytes, atomic_write_csv, atomic_write_text
+from uram_sim.parallel import run_tasks
+from uram_sim.planning.planners import make_planner
+from uram_sim.radio.dataset import dataset_dir, load_manifest
+from uram_sim.radio.field import CLIP_DB
+
+DISPLAY = {
+    "ppo": "Proposed (PPO)",
+    "cmaes": "CMA-ES",
+    "mcts": "MCTS",
+    "random": "Random",
+    "greedy": "Greedy",
+    "lawnmower": "Lawnmower",
+    "bayes_unet": "Bayesian UNet",
+    "spectrum_surveying": "Spectrum Surveying",
+    "gp_dkl": "GP-DKL",
+    "gp": "GP",
+    "idw": "IDW",
+}
+
+
+@dataclass(frozen=True)
+class ClosedLoopConfig:
+    """Settings of ``uram-sim bench closed-loop``.
+
+    Attributes:
+        dataset: Dataset name or folder.
+        reconstructors: Registered reconstructor names (columns of the table).
+        planners: Registered planner names (rows within a budget); the first is the reference
+            of the paired comparisons.
+        budgets_km: Travel budgets [km].
+        scenes: Use the first this many evaluation scenes of the manifest (``None``: all).
+        tx_per_scene: Use the first this many episodes of each scene (``None``: all).
+        env: Every other setting of the environment (its dataset, split, budget and
+            reconstructor are set per cell).
+        out_dir: Where the store and the reports go.
+        workers: Episodes in parallel in a local process pool.
+        executor: ``"local"`` or ``"ray"``.
+        threads: Torch threads per worker.
+    """
+
+    dataset: str = "uram-150"
+    reconstructors: tuple[str, ...] = ("bayes_unet", "spectrum_surveying", "gp_dkl")
+    planners: tuple[str, ...] = ("ppo", "cmaes", "mcts", "random", "greedy")
+    budgets_km: tuple[float, ...] = (1.0, 2.0, 4.0)
+    scenes: int | None = None
+    tx_per_scene: int | None = None
+    env: RadioMappingConfig = field(default_factory=RadioMappingConfig)
+    out_dir: str = "bench-closed-loop"
+    workers: int = 2
+    executor: str = "local"
+    threads: int = 1
+
+    def __post_init__(self) -> None:
+        for name, values in (
+            ("reconstructors", self.reconstructors),
+            ("planners", self.planners),
+            ("budgets_km", self.budgets_km),
+        ):
+            if not values:
+                raise ValueError(f"{name} is empty; name at least one")
+        if any(not b > 0 for b in self.budgets_km):
+            raise ValueError(f"budgets_km must be positive, got {self.budgets_km}")
+
+
+@dataclass(frozen=True)
+class Task:
+    """One episode of one cell."""
+
+    episode: str
+    seed: int
+    planner: str
+    reconstructor: str
+    budget_km: float
+
+    @property
+    def key(self) -> str:
+        return f"{self.episode}|{self.planner}|{self.reconstructor}|{self.budget_km:g}"
+
+
+def episode_list(cfg: ClosedLoopConfig) -> list[dict[str, Any]]:
+    """The manifest's closed-loop episodes on built evaluation scenes, limited as configured."""
+    manifest = load_manifest(dataset_dir(cfg.dataset))
+    built = {s["id"] for s in manifest["scenes"] if s["split"] == "eval" and s.get("sha256")}
+    by_scene: dict[str, list[dict[str, Any]]] = defaultdict(list)
+    for ep in manifest["episodes"]:
+        if ep["scene"] in built:
+            by_scene[ep["scene"]].append(ep)
+    if not by_scene:
+        raise ValueError(
+            f"dataset {cfg.dataset!r} has no built evaluation scene; build it with "
+            "`uram-sim dataset build --splits eval`"
+        )
+    scenes = sorted(by_scene)[: cfg.scenes]
+    return [ep for s in scenes for ep in by_scene[s][: cfg.tx_per_scene]]
+
+
+def plan_tasks(cfg: ClosedLoopConfig) -> list[Task]:
+    """Every (episode, planner, reconstructor, budget) the configuration asks for."""
+    return [
+        Task(ep["id"], int(ep["seed"]), planner, recon, float(budget))
+        for budget in cfg.budgets_km
+        for recon in cfg.reconstructors
+        for planner in cfg.planners
+        for ep in episode_list(cfg)
+    ]
+
+
+# --- the resumable store ------------------------------------------------------------------
+
+
+class EpisodeStore:
+    """``episodes.jsonl``: one JSON object per finished episode, appended and fsynced."""
+
+    def __init__(self, path: str | os.PathLike[str]) -> None:
+        self.path = Path(path)
+
+    def rows(self) -> list[dict[str, Any]]:
+        """The finished episodes; a torn last line (a crash mid-write) is dropped."""
+        if not self.path.is_file():
+            return []
+        rows = []
+        lines = self.path.read_text(encoding="utf-8").splitlines()
+        for i, line in enumerate(lines):
+            try:
+                rows.append(json.loads(line))
+            except json.JSONDecodeError:
+                if i != len(lines) - 1:
+                    raise ValueError(
+                        f"{self.path}: line {i + 1} is not JSON; the store is damaged (delete the line to continue)"
+                    ) from None
+        return rows
+
+    def append(self, row: dict[str, Any]) -> None:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        text = self.path.read_text(encoding="utf-8") if self.path.is_file() else ""
+        if text and not text.endswith("\n"):  # drop a torn last line before appending
+            atomic_write_text(self.path, text[: text.rfind("\n") + 1])
+        with self.path.open("a", encoding="utf-8") as f:
+            f.write(json.dumps(row) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+
+
+# --- one episode in a worker ----------------------------------------------------------------
+
+_ENVS: dict[tuple, RadioMappingEnv] = {}
+_PLANNERS: dict[str, Any] = {}
+
+
+def _init_worker(threads: int) -> None:
+    import torch
+
+    torch.set_num_threads(threads)
+
+
+def run_task(base: RadioMappingConfig, task: Task, threads: int) -> dict[str, Any]:
+    """Fly one task's episode (in a worker; environments and planners are cached per process)."""
+    _init_worker(threads)
+    kwargs = dict(base.reconstructor_kwargs)
+    if task.reconstructor == "bayes_unet":  # it sets torch's thread count itself
+        kwargs.setdefault("threads", threads)
+    cfg = replace(
+        base, split="eval", budget_km=task.budget_km, reconstructor=task.reconstructor, reconstructor_kwargs=kwargs
+    )
+    key = (task.reconstructor, task.budget_km)
+    if key not in _ENVS:
+        _ENVS[key] = RadioMappingEnv(cfg)
+    if task.planner not in _PLANNERS:
+        _PLANNERS[task.planner] = make_planner(task.planner)
+    result = run_episode(_ENVS[key], _PLANNERS[task.planner], seed=task.seed, episode=task.episode)
+    return {"key": task.key} | result.row()
+
+
+def run_closed_loop(cfg: ClosedLoopConfig, progress: bool = True) -> dict[str, Any]:
+    """Fly every pending episode, then rewrite the reports; returns the summary."""
+    out = Path(cfg.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    store = EpisodeStore(out / "episodes.jsonl")
+    tasks = plan_tasks(cfg)
+    done = {r["key"] for r in store.rows()}
+    pending = [t for t in tasks if t.key not in done]
+    env = replace(cfg.env, dataset=cfg.dataset)
+    atomic_write_text(out / "config.json", json.dumps(asdict(cfg) | {"env": asdict(env)}, indent=1) + "\n")
+    bar = tqdm(total=len(tasks), initial=len(tasks) - len(pending), desc="closed loop", disable=not progress)
+    t0 = time.perf_counter()
+    work = [(env, t, cfg.threads) for t in pending]
+    for row in run_tasks(run_task, work, executor=cfg.executor, workers=cfg.workers):
+        store.append(row)
+        bar.update(1)
+        bar.set_postfix_str(f"{row['planner']}/{row['reconstructor']}/{row['budget_km']:g} km rmse {row['rmse']:.4f}")
+    bar.close()
+    wanted = {t.key for t in tasks}
+    rows = [r for r in store.rows() if r["key"] in wanted]
+    summary = write_reports(out, rows, cfg)
+    summary["wall_s_this_run"] = round(time.perf_counter() - t0, 1)
+    return summary
+
+
+# --- reports ----------------------------------------------------------------------------------
+
+
+def _ci95(values: np.ndarray) -> float:
+    if len(values) < 2:
+        return float("nan")
+    return float(sps.t.ppf(0.975, len(values) - 1) * values.std(ddof=1) / math.sqrt(len(values)))
+
+
+def summarize(rows: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per (budget, planner, reconstructor): episodes, best / avg / worst RMSE and the rest."""
+    cells: dict[tuple, list[dict[str, Any]]] = defaultdict(list)
+    for r in rows:
+        cells[(r["budget_km"], r["planner"], r["reconstructor"])].append(r)
+    out = []
+    for (budget, planner, recon), rs in sorted(cells.items(), key=lambda kv: (kv[0][0], kv[0][1], kv[0][2])):
+        rmse = np.array([r["rmse"] for r in rs])
+        out.append(
+            {
+                "budget_km": budget,
+                "planner": planner,
+                "reconstructor": recon,
+                "episodes": len(rs),
+                "rmse_best": float(rmse.min()),
+                "rmse_avg": float(rmse.mean()),
+                "rmse_worst": float(rmse.max()),
+                "rmse_ci95": _ci95(rmse),
+                "rmse_db_avg": float(rmse.mean() * CLIP_DB),
+                "rmse_db_best": float(rmse.min() * CLIP_DB),
+                "rmse_db_worst": float(rmse.max() * CLIP_DB),
+                "sigma_final_avg": float(np.mean([r["sigma"] for r in rs])),
+                "sigma_reduction_avg": float(np.mean([1 - r["sigma"] / max(r["sigma0"], 1e-12) for r in rs])),
+                "crashes": int(sum(r["crashed"] for r in rs)),
+                "stuck": int(sum(r["stuck"] for r in rs)),
+                "distance_m_avg": float(np.mean([r["distance_m"] for r in rs])),
+                "distance_m_max": float(np.max([r["distance_m"] for r in rs])),
+                "steps_avg": float(np.mean([r["steps"] for r in rs])),
+                "wall_s_avg": float(np.mean([r["wall_s"] for r in rs])),
+            }
+        )
+    return out
+
+
+def paired_differences(rows: Iterable[dict[str, Any]], reference: str) -> list[dict[str, Any]]:
+    """Per (budget, reconstructor, planner ≠ reference): mean per-episode RMSE difference
+    (planner − reference) over the episodes both flew, with its 95 % CI."""
+    by: dict[tuple, dict[str, float]] = defaultdict(dict)
+    for r in rows:
+        by[(r["budget_km"], r["reconstructor"], r["planner"])][r["episode"]] = r["rmse"]
+    out = []
+    for (budget, recon, planner), per_ep in sorted(by.items()):
+        ref = by.get((budget, recon, reference))
+        if planner == reference or not ref:
+            continue
+        common = sorted(set(per_ep) & set(ref))
+        if not common:
+            continue
+        d = np.array([per_ep[e] - ref[e] for e in common])
+        out.append(
+            {
+                "budget_km": budget,
+                "reconstructor": recon,
+                "planner": planner,
+                "reference": reference,
+                "episodes": len(common),
+                "rmse_diff_mean": float(d.mean()),
+                "rmse_diff_ci95": _ci95(d),
+                "reference_better_share": float(np.mean(d > 0)),
+            }
+        )
+    return out
+
+
+def markdown_table(cells: list[dict[str, Any]], planners: list[str], reconstructors: list[str]) -> str:
+    """The paper's layout: a row per (budget, planner), best / avg / worst per reconstructor."""
+    index = {(c["budget_km"], c["planner"], c["reconstructor"]): c for c in cells}
+    budgets = sorted({c["budget_km"] for c in cells})
+    head = (
+        "| Budget | Planner | " + " | ".join(f"{DISPLAY.get(r, r)} best / avg / worst" for r in reconstructors) + " |"
+    )
+    lines = [head, "|---|---|" + "---|" * len(reconstructors)]
+    for b in budgets:
+        for p in planners:
+            row = [f"B = {b:g} km", DISPLAY.get(p, p)]
+            for r in reconstructors:
+                c = index.get((b, p, r))
+                row.append(
+                    f"{c['rmse_best']:.4f} / **{c['rmse_avg']:.4f}** / {c['rmse_worst']:.4f}" if c is not None else "–"
+                )
+            lines.append("| " + " | ".join(row) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def write_reports(out: Path, rows: list[dict[str, Any]], cfg: ClosedLoopConfig) -> dict[str, Any]:
+    """Rewrite every report from the store's rows; returns the summary."""
+    cells = summarize(rows)
+    planners = [p for p in cfg.planners if any(c["planner"] == p for c in cells)]
+    recons = [r for r in cfg.reconstructors if any(c["reconstructor"] == r for c in cells)]
+    paired = paired_differences(rows, cfg.planners[0])
+    flat = [{k: v for k, v in r.items() if not isinstance(v, list)} for r in rows]
+    atomic_write_csv(out / "episodes.csv", flat)
+    atomic_write_csv(out / "cells.csv", cells)
+    summary = {
+        "episodes": len(rows),
+        "episodes_per_cell": sorted({c["episodes"] for c in cells}),
+        "crashes": int(sum(r["crashed"] for r in rows)),
+        "over_budget": int(sum(r["distance_m"] > r["budget_km"] * 1000 + 1e-6 for r in rows)),
+        "cells": cells,
+        "paired": paired,
+    }
+    atomic_write_text(out / "summary.json", json.dumps(summary, indent=1) + "\n")
+    n = summary["episodes_per_cell"]
+    text = [
+        "# Closed-loop benchmark\n",
+        f"Dataset `{cfg.dataset}`, flight mode `{cfg.env.flight_mode}`, {len(rows)} episodes "
+        f"({'/'.join(map(str, n))} per cell). RMSE over the valid cells of all layers, normalised "
+        f"(× {CLIP_DB:g} for dB); best / **avg** / worst over the cell's episodes.\n",
+        markdown_table(cells, planners, recons),
+        "\n## Per cell\n",
+        "| budget km | planner | reconstructor | episodes | RMSE avg ± 95 % CI | RMSE dB avg | final Σ | Σ reduction | "
+        "crashes | distance m (avg / max) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for c in cells:
+        text.append(
+            f"| {c['budget_km']:g} | {c['planner']} | {c['reconstructor']} | {c['episodes']} | "
+            f"{c['rmse_avg']:.4f} ± {c['rmse_ci95']:.4f} | {c['rmse_db_avg']:.2f} | {c['sigma_final_avg']:.1f} | "
+            f"{100 * c['sigma_reduction_avg']:.1f} % | {c['crashes']} | "
+            f"{c['distance_m_avg']:.0f} / {c['distance_m_max']:.0f} |"
+        )
+    if paired:
+        text += [
+            f"\n## Paired against `{cfg.planners[0]}` (same episodes)\n",
+            "| budget km | reconstructor | planner | episodes | RMSE(planner) − RMSE(ref), mean ± 95 % CI | "
+            "episodes where the reference is better |",
+            "|---|---|---|---|---|---|",
+        ]
+        for p in paired:
+            text.append(
+                f"| {p['budget_km']:g} | {p['reconstructor']} | {p['planner']} | {p['episodes']} | "
+                f"{p['rmse_diff_mean']:+.4f} ± {p['rmse_diff_ci95']:.4f} | {100 * p['reference_better_share']:.0f} % |"
+            )
+    atomic_write_text(out / "table.md", "\n".join(text) + "\n")
+    _plot_budget(out / "rmse_vs_budget.png", cells, planners, recons)
+    _plot_steps(out / "rmse_vs_step.png", rows, planners, recons)
+    return summary
+
+
+def _figure(n: int) -> tuple[Any, list[Any]]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, n, figsize=(4.2 * n, 3.6), squeeze=False)
+    return fig, list(axes[0])
+
+
+def _save_figure(fig: Any, path: Path) -> None:
+    import matplotlib.pyplot as plt
+
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    atomic_write_bytes(path, buffer.getvalue())
+
+
+def _plot_budget(path: Path, cells: list[dict[str, Any]], planners: list[str], recons: list[str]) -> None:
+    fig, axes = _figure(len(recons))
+    for ax, r in zip(axes, recons, strict=True):
+        for p in planners:
+            cs = sorted(
+                (c for c in cells if c["planner"] == p and c["reconstructor"] == r), key=lambda c: c["budget_km"]
+            )
+            if cs:
+                ax.errorbar(
+                    [c["budget_km"] for c in cs],
+                    [c["rmse_avg"] for c in cs],
+                    yerr=[0 if math.isnan(c["rmse_ci95"]) else c["rmse_ci95"] for c in cs],
+                    marker="o",
+                    capsize=3,
+                    label=DISPLAY.get(p, p),
+                )
+        ax.set_title(DISPLAY.get(r, r))
+        ax.set_xlabel("budget [km]")
+        ax.set_ylabel("final RMSE (normalised)")
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    _save_figure(fig, path)
+
+
+def _plot_steps(path: Path, rows: list[dict[str, Any]], planners: list[str], recons: list[str]) -> None:
+    fig, axes = _figure(len(recons))
+    budget = max(r["budget_km"] for r in rows)
+    for ax, r in zip(axes, recons, strict=True):
+        for p in planners:
+            sel = [
+                x["rmse_per_step"]
+                for x in rows
+                if x["planner"] == p and x["reconstructor"] == r and x["budget_km"] == budget
+            ]
+            if not sel:
+                continue
+            # an episode that has ended keeps its final RMSE for the later steps
+            length = max(len(c) for c in sel)
+            padded = np.array([c + [c[-1]] * (length - len(c)) for c in sel])
+            ax.plot(np.arange(length), padded.mean(axis=0), label=DISPLAY.get(p, p))
+        ax.set_title(f"{DISPLAY.get(r, r)}, B = {budget:g} km")
+        ax.set_xlabel("decision step")
+        ax.set_ylabel("RMSE (normalised), mean over episodes")
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    _save_figure(fig, path)

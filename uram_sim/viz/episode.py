@@ -1,0 +1,226 @@
+"""One closed-loop episode to an MP4: the MuJoCo chase view beside truth, belief mean and
+uncertainty per layer, with the flown path, the step's candidates and the chosen waypoint.
+
+The episode is flown first (keeping its history); the video replays the recorded
+trajectory afterwards, so the decision loop never pays for RGB rendering. The map panels
+are drawn once per decision step with matplotlib; only the drone's marker moves between
+them.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import imageio.v2 as imageio
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import mujoco
+import numpy as np
+
+from uram_sim.city.grid import GridSpec
+from uram_sim.envs.rollout import EpisodeResult
+from uram_sim.fileio import atomic_path
+from uram_sim.sim.flight import Trajectory
+from uram_sim.sim.scene import CHASE_CAMERA, SimScene
+from uram_sim.viz.video import add_path
+
+
+@dataclass(frozen=True)
+class EpisodeVideoConfig:
+    """Settings of the episode video.
+
+    Attributes:
+        fps: Video frames per second.
+        speedup: Simulated seconds per video second.
+        chase_px: ``(height, width)`` of the chase view [pixels].
+        panel_px: Height of the map panels [pixels] (their width follows the layer count).
+    """
+
+    fps: int = 10
+    speedup: float = 8.0
+    chase_px: tuple[int, int] = (480, 480)
+    panel_px: int = 480
+
+
+def _panels(
+    truth: np.ndarray,
+    mean: np.ndarray,
+    uncertainty: np.ndarray,
+    grid: GridSpec,
+    path_xy: np.ndarray,
+    candidates_xy: np.ndarray | None,
+    chosen_xy: np.ndarray | None,
+    title: str,
+    height_px: int,
+    u_max: float,
+) -> tuple[np.ndarray, list[tuple[plt.Axes, np.ndarray]]]:
+    """The 3 × layers panel image and, per axes, the affine map from world xy [m] to pixels."""
+    layers = truth.shape[0]
+    dpi = 100
+    fig, axes = plt.subplots(
+        3, layers, figsize=(1.25 * layers * height_px / 3 / dpi, height_px / dpi), dpi=dpi, squeeze=False
+    )
+    x0, y0, x1, y1 = grid.extent_m
+    extent = (x0, x1, y0, y1)
+    rows = (
+        ("truth", truth, "viridis", (0, 1)),
+        ("mean", mean, "viridis", (0, 1)),
+        ("U", uncertainty, "magma", (0, u_max)),
+    )
+    for i, (name, maps, cmap, (lo, hi)) in enumerate(rows):
+        for k in range(layers):
+            ax = axes[i][k]
+            ax.imshow(maps[k], origin="lower", extent=extent, cmap=cmap, vmin=lo, vmax=hi, interpolation="nearest")
+            if len(path_xy):
+                ax.plot(path_xy[:, 0], path_xy[:, 1], color="white", lw=0.8)
+            if i > 0 and candidates_xy is not None and len(candidates_xy):
+                ax.plot(candidates_xy[:, 0], candidates_xy[:, 1], ".", color="cyan", ms=2)
+            if i > 0 and chosen_xy is not None:
+                ax.plot(chosen_xy[0], chosen_xy[1], "*", color="red", ms=6)
+            ax.set_xlim(x0, x1)
+            ax.set_ylim(y0, y1)
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if i == 0:
+                ax.set_title(f"z = {grid.layer_heights_m[k]:g} m", fontsize=7)
+            if k == 0:
+                ax.set_ylabel(name, fontsize=7)
+    fig.suptitle(title, fontsize=7)
+    fig.tight_layout(pad=0.3)
+    fig.canvas.draw()
+    image = np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
+    h = image.shape[0]
+    maps = []
+    for ax in axes.ravel():
+        # world (x, y) → display pixels (origin bottom-left) → image rows/cols
+        a = ax.transData.transform(np.array([[x0, y0], [x1, y1]]))
+        maps.append((ax, np.array([a[0, 0], a[1, 0], h - a[0, 1], h - a[1, 1]])))
+    plt.close(fig)
+    return image, maps
+
+
+def _dot(image: np.ndarray, maps: list, grid: GridSpec, xy: np.ndarray, color: tuple[int, int, int]) -> None:
+    x0, y0, x1, y1 = grid.extent_m
+    for _, (c0, c1, r0, r1) in maps:
+        c = round(c0 + (xy[0] - x0) / (x1 - x0) * (c1 - c0))
+        r = round(r0 + (xy[1] - y0) / (y1 - y0) * (r1 - r0))
+        image[max(0, r - 2) : r + 3, max(0, c - 2) : c + 3] = color
+
+
+def _compose(chase: np.ndarray, panel: np.ndarray) -> np.ndarray:
+    """Side by side on white, padded to multiples of 16 pixels (what H.264 encoders want)."""
+    h = -(-max(chase.shape[0], panel.shape[0]) // 16) * 16
+    w = -(-(chase.shape[1] + panel.shape[1]) // 16) * 16
+    frame = np.full((h, w, 3), 255, np.uint8)
+    frame[: chase.shape[0], : chase.shape[1]] = chase
+    frame[: panel.shape[0], chase.shape[1] : chase.shape[1] + panel.shape[1]] = panel
+    return frame
+
+
+def write_episode_video(
+    scene: SimScene,
+    result: EpisodeResult,
+    truth: np.ndarray,
+    grid: GridSpec,
+    path: str | os.PathLike[str],
+    config: EpisodeVideoConfig | None = None,
+) -> Path:
+    """Render an episode flown with ``keep_history=True`` to an MP4 (H.264), written atomically.
+
+    Args:
+        scene: The compiled scene the episode flew in.
+        result: The episode, with its history.
+        truth: The normalised true field (layers, H, W).
+        grid: The field's grid.
+        path: Output ``.mp4``.
+        config: Frame rate, speed-up and sizes.
+
+    Raises:
+        ValueError: the episode has no history (fly it with ``keep_history=True``).
+    """
+    cfg = config or EpisodeVideoConfig()
+    if not result.history or result.start_mean is None or result.start_uncertainty is None:
+        raise ValueError("the episode has no history to render; run it with run_episode(..., keep_history=True)")
+    start_mean, start_uncertainty = result.start_mean, result.start_uncertainty
+    u_max = float(max(start_uncertainty.max(), 1e-6))
+    model = scene.model
+    data = mujoco.MjData(model)
+    ch, cw = cfg.chase_px
+    renderer = mujoco.Renderer(model, ch, cw)
+    flown = Trajectory.concatenate([h.trajectory for h in result.history])
+    out = Path(path)
+    try:
+        with atomic_path(out) as tmp:
+            writer = imageio.get_writer(
+                tmp, fps=cfg.fps, codec="libx264", pixelformat="yuv420p", macro_block_size=16, ffmpeg_log_level="error"
+            )
+            try:
+                mean, unc = start_mean, start_uncertainty
+                for k, step in enumerate(result.history):
+                    before = result.history[k - 1] if k else None
+                    if before is not None:
+                        mean, unc = before.mean, before.uncertainty
+                    upto = Trajectory.concatenate([h.trajectory for h in result.history[:k]])
+                    title = (
+                        f"{result.planner} / {result.reconstructor}, step {step.step}: RMSE "
+                        f"{(before.rmse if before else result.rmse_per_step[0]):.4f}, "
+                        f"budget left {(before.budget_left_m if before else result.budget_km * 1000):.0f} m"
+                    )
+                    valid = step.valid
+                    panel, maps = _panels(
+                        truth,
+                        mean,
+                        unc,
+                        grid,
+                        upto.pos_m[:, :2] if len(upto) else np.zeros((0, 2)),
+                        step.candidates_m[valid, :2],
+                        step.candidates_m[step.chosen, :2],
+                        title,
+                        cfg.panel_px,
+                        u_max,
+                    )
+                    traj = step.trajectory
+                    if len(traj) == 0:
+                        continue
+                    dt = cfg.speedup / cfg.fps
+                    times = np.arange(traj.t_s[0], traj.t_s[-1] + 1e-9, dt)
+                    for t in times if len(times) else traj.t_s[:1]:
+                        i = int(np.clip(np.searchsorted(traj.t_s, t), 0, len(traj) - 1))
+                        data.qpos[0:3] = traj.pos_m[i]
+                        data.qpos[3:7] = traj.quat_wxyz[i]
+                        mujoco.mj_forward(model, data)
+                        renderer.update_scene(data, camera=CHASE_CAMERA)
+                        j = int(np.searchsorted(flown.t_s, t, side="right"))
+                        add_path(renderer.scene, flown.pos_m[:j:5], (0.1, 0.9, 1.0, 1.0), 4.0)
+                        add_path(
+                            renderer.scene,
+                            np.array([traj.pos_m[i], step.candidates_m[step.chosen]]),
+                            (1, 0.2, 0.2, 1),
+                            2,
+                        )
+                        chase = renderer.render().copy()
+                        frame_panel = panel.copy()
+                        _dot(frame_panel, maps, grid, traj.pos_m[i, :2], (255, 40, 40))
+                        writer.append_data(_compose(chase, frame_panel))
+            finally:
+                writer.close()
+    finally:
+        renderer.close()
+    return out
+
+
+def belief_png(
+    truth: np.ndarray, mean: np.ndarray, uncertainty: np.ndarray, grid: GridSpec, path_xy: np.ndarray
+) -> bytes:
+    """A PNG of the final truth / mean / uncertainty panels with the flown path (for summaries)."""
+    image, _ = _panels(
+        truth, mean, uncertainty, grid, path_xy, None, None, "", 480, float(max(uncertainty.max(), 1e-6))
+    )
+    buffer = io.BytesIO()
+    imageio.imwrite(buffer, image, format="png")
+    return buffer.getvalue()
