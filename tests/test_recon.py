@@ -45,6 +45,26 @@ def test_masks_keep_what_they_say():
     assert set(np.unique(blocks.mean(axis=1))) <= {0.0, 1.0}  # whole patches
 
 
+def test_augmented_minibatches_keep_radio_targets_and_geometry_together(fixture_maps):
+    from uram_sim.recon.train import make_inputs
+
+    cfg = TrainConfig(dataset="fixture", input_noise_db=0.0, geometry_keep=(1.0, 1.0), trajectory_mask_prob=0.0)
+    idx = np.arange(len(fixture_maps.target))
+    plain = make_inputs(fixture_maps, idx, 0.3, cfg, GRID, np.random.default_rng(0))
+    turned = make_inputs(fixture_maps, idx, 0.3, cfg, GRID, np.random.default_rng(0), augment=True)
+    layers = fixture_maps.target.shape[1]
+    overlap = []
+    for x, target, valid in (plain, turned):
+        radio, mask = x[:, :layers], x[:, layers : 2 * layers].bool()
+        assert torch.equal(radio[mask], target[mask]) and not mask[valid == 0].any()
+        # how the height map lines up with the valid cells does not change under a symmetry
+        built = x[:, 2 * layers] > 0
+        overlap.append((built & (valid[:, 0] > 0)).sum(dim=(1, 2)).tolist())
+    assert overlap[0] == overlap[1]
+    assert not torch.equal(plain[1], turned[1])  # the symmetries were applied
+    assert sorted(turned[1].flatten().tolist()) == pytest.approx(sorted(plain[1].flatten().tolist()))
+
+
 def test_observation_network_input_and_belief():
     obs = Observation.from_gain_db(
         GRID, np.full((2, 25, 25), np.nan), np.zeros((2, 25, 25), int), np.full((25, 25), 12.0), np.ones((25, 25), bool)

@@ -52,6 +52,8 @@ class TrainConfig:
         geometry_patch: Side of the geometric mask's patches [cells].
         geometry_keep: Range of p_g, the keep probability of a patch.
         input_noise_db: Gaussian noise on observed radio values, as the scanner adds [dB].
+        augment: Rotate (by multiples of 90°) and mirror each training map at random; the
+            physics does not change under these symmetries of the square scene.
         val_fraction: Share of the training scenes held out for validation and η.
         unet: Architecture.
         eval_samples: MC-dropout passes S at inference.
@@ -69,6 +71,7 @@ class TrainConfig:
     geometry_patch: int = 5
     geometry_keep: tuple[float, float] = (0.0, 1.0)
     input_noise_db: float = 2.0
+    augment: bool = True
     val_fraction: float = 0.1
     unet: UNetConfig = field(default_factory=UNetConfig)
     eval_samples: int = 10
@@ -111,29 +114,47 @@ def load_maps(
     return MapSet(np.stack(targets), np.stack(valids), np.stack(heights), ids), grid
 
 
+def _symmetry(a: np.ndarray, k: int, flip: bool) -> np.ndarray:
+    """``a`` (…, H, W) rotated by ``k`` quarter turns and mirrored left-right if ``flip``."""
+    a = np.rot90(a, k, axes=(-2, -1))
+    return np.ascontiguousarray(a[..., ::-1] if flip else a)
+
+
 def make_inputs(
-    maps: MapSet, idx: np.ndarray, keep: float, cfg: TrainConfig, grid: Any, rng: np.random.Generator
+    maps: MapSet,
+    idx: np.ndarray,
+    keep: float,
+    cfg: TrainConfig,
+    grid: Any,
+    rng: np.random.Generator,
+    augment: bool = False,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """A minibatch: network inputs, targets and valid masks for the maps ``idx``."""
+    """A minibatch: network inputs, targets and valid masks for the maps ``idx`` (each under a
+    random symmetry of the square when ``augment``)."""
     n_layers = maps.target.shape[1]
-    xs = []
+    xs, targets, valids = [], [], []
     for i in idx:
-        valid = maps.valid[i]
+        target, valid, height = maps.target[i], maps.valid[i], maps.height[i]
+        if augment:
+            k, flip = int(rng.integers(4)), bool(rng.integers(2))
+            target, valid, height = (_symmetry(a, k, flip) for a in (target, valid, height))
         if rng.random() < cfg.trajectory_mask_prob:
             radio_mask = trajectory_radio_mask(valid, grid, keep, rng)
         else:
             radio_mask = iid_radio_mask(valid, keep, rng)
-        noisy = maps.target[i] + rng.normal(0, cfg.input_noise_db / CLIP_DB, size=radio_mask.shape)
+        noisy = target + rng.normal(0, cfg.input_noise_db / CLIP_DB, size=radio_mask.shape)
         radio = np.where(radio_mask, np.clip(noisy, 0, 1), 0.0)
         geo = block_geometry_mask(grid.shape, cfg.geometry_patch, rng.uniform(*cfg.geometry_keep), rng)
         xs.append(
-            np.concatenate(
-                [radio, radio_mask, (np.where(geo, maps.height[i], 0) / HEIGHT_SCALE_M)[None], geo[None]]
-            ).astype(np.float32)
+            np.concatenate([radio, radio_mask, (np.where(geo, height, 0) / HEIGHT_SCALE_M)[None], geo[None]]).astype(
+                np.float32
+            )
         )
+        targets.append(target)
+        valids.append(valid)
     x = torch.from_numpy(np.stack(xs))
     assert x.shape[1] == 2 * n_layers + 2
-    return x, torch.from_numpy(maps.target[idx]), torch.from_numpy(maps.valid[idx].astype(np.float32))
+    return x, torch.from_numpy(np.stack(targets)), torch.from_numpy(np.stack(valids).astype(np.float32))
 
 
 def _split_scenes(scenes: list[str], fraction: float, seed: int) -> set[str]:
@@ -220,7 +241,7 @@ def train_bayes_unet(cfg: TrainConfig, resume: bool = True, progress: bool = Tru
             for group in opt.param_groups:
                 group["lr"] = 0.5 * cfg.learning_rate * (1 + math.cos(math.pi * step / total_steps))
             idx = order[b * cfg.batch_size : (b + 1) * cfg.batch_size]
-            x, target, valid = make_inputs(train, idx, keep, cfg, grid, rng)
+            x, target, valid = make_inputs(train, idx, keep, cfg, grid, rng, augment=cfg.augment)
             mean, logvar = model(x)
             loss = gaussian_nll(mean, logvar, target, valid)
             opt.zero_grad()
