@@ -97,9 +97,16 @@ def test_train_policy_writes_the_agent_and_resumes(tmp_path):
     result = train_policy(cfg)
     assert {"eval_rmse", "eval_sigma", "eval_crash_share"} <= set(result)
     out = tmp_path / "agent"
-    assert {"checkpoint.zip", "eval.csv", "progress.csv", "learning_curve.png", "train_config.json"} <= {
+    assert {"checkpoint.zip", "model.zip", "eval.csv", "progress.csv", "learning_curve.png", "train_config.json"} <= {
         p.name for p in out.iterdir()
     }
+    # the shipped policy flies through the planner interface, like every baseline
+    from uram_sim.envs import RadioMappingEnv
+    from uram_sim.envs.rollout import run_episode
+    from uram_sim.planning.planners import make_planner
+
+    flown = run_episode(RadioMappingEnv(env), make_planner("ppo", path=out / "model.zip"), seed=3)
+    assert flown.planner == "ppo" and 0 < flown.distance_m <= 100.0 + 1e-6
     rows_before = len((out / "eval.csv").read_text().splitlines())
     train_policy(replace_steps(cfg, 32))
     assert len((out / "eval.csv").read_text().splitlines()) > rows_before

@@ -1,5 +1,6 @@
 """Stage I: observations, beliefs, the registry, the baselines and the Bayesian UNet."""
 
+import math
 from dataclasses import replace
 
 import numpy as np
@@ -63,6 +64,18 @@ def test_augmented_minibatches_keep_radio_targets_and_geometry_together(fixture_
     assert overlap[0] == overlap[1]
     assert not torch.equal(plain[1], turned[1])  # the symmetries were applied
     assert sorted(turned[1].flatten().tolist()) == pytest.approx(sorted(plain[1].flatten().tolist()))
+
+
+def test_beta_nll_rescales_the_mean_gradient_by_the_variance():
+    from uram_sim.recon.unet import gaussian_nll
+
+    target, valid = torch.zeros(1, 1, 1, 2), torch.ones(1, 1, 1, 2)
+    logvar = torch.tensor([[[[0.0, math.log(4.0)]]]])
+    for beta, expected in ((0.0, [1.0, 0.25]), (0.5, [1.0, 0.5]), (1.0, [1.0, 1.0])):
+        mean = torch.ones(1, 1, 1, 2, requires_grad=True)
+        gaussian_nll(mean, logvar, target, valid, beta=beta).backward()
+        # d/dmean of the cell average: (mean − target) / σ² · σ^(2β) / cells
+        assert mean.grad.flatten().tolist() == pytest.approx([e / 2 for e in expected])
 
 
 def test_observation_network_input_and_belief():

@@ -305,6 +305,8 @@ def cmd_train_recon(args: argparse.Namespace) -> None:
         batch_size=args.batch_size,
         learning_rate=args.lr,
         trajectory_mask_prob=args.trajectory_mask_prob,
+        augment=not args.no_augment,
+        nll_beta=args.nll_beta,
         unet=UNetConfig(width=args.width),
         seed=args.seed,
     )
@@ -366,7 +368,7 @@ def cmd_bench_env(args: argparse.Namespace) -> None:
     from uram_sim.envs.radio_mapping import RadioMappingConfig
 
     cfg = RadioMappingConfig(dataset=args.dataset, split=args.split, reconstructor=args.reconstructor)
-    result = run_env_benchmark(cfg, steps=args.steps)
+    result = run_env_benchmark(cfg, steps=args.steps, threads=args.threads)
     _report(env_benchmark_markdown(result), result, args.json_out)
 
 
@@ -388,6 +390,7 @@ def cmd_train_policy(args: argparse.Namespace) -> None:
         n_envs=args.envs,
         eval_every=args.eval_every,
         eval_episodes=args.eval_episodes,
+        eval_split=args.eval_split,
         seed=args.seed,
     )
     result = train_policy(cfg, resume=not args.restart)
@@ -553,6 +556,7 @@ def build_parser() -> argparse.ArgumentParser:
     benv.add_argument("--split", default="rl")
     benv.add_argument("--reconstructor", default="bayes_unet")
     benv.add_argument("--steps", type=int, default=40)
+    benv.add_argument("--threads", type=int, default=1, help="torch threads (1: the one-core figure)")
     benv.add_argument("--json-out")
     benv.set_defaults(func=cmd_bench_env)
 
@@ -586,6 +590,8 @@ def build_parser() -> argparse.ArgumentParser:
     trec.add_argument("--lr", type=float, default=1e-3)
     trec.add_argument("--width", type=int, default=16, help="channels of the first UNet stage")
     trec.add_argument("--trajectory-mask-prob", type=float, default=0.5, help="share of flight-shaped radio masks")
+    trec.add_argument("--nll-beta", type=float, default=0.5, help="β of the β-NLL (0: the paper's plain NLL)")
+    trec.add_argument("--no-augment", action="store_true", help="no random rotations / mirrors of the maps")
     trec.add_argument("--seed", type=int, default=0)
     trec.add_argument("--restart", action="store_true", help="ignore an existing checkpoint")
     trec.set_defaults(func=cmd_train_recon)
@@ -614,6 +620,7 @@ def build_parser() -> argparse.ArgumentParser:
     tpol.add_argument("--envs", type=int, default=2)
     tpol.add_argument("--eval-every", type=int, default=10_000)
     tpol.add_argument("--eval-episodes", type=int, default=10)
+    tpol.add_argument("--eval-split", default="eval", help="split of the held-out evaluation episodes")
     tpol.add_argument("--out-dir", default="agents/ppo_transformer")
     tpol.add_argument("--seed", type=int, default=0)
     tpol.add_argument("--restart", action="store_true")

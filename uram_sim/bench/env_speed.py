@@ -16,8 +16,14 @@ import numpy as np
 from uram_sim.envs.radio_mapping import RadioMappingConfig, RadioMappingEnv
 
 
-def run_env_benchmark(config: RadioMappingConfig, steps: int = 40, seed: int = 0) -> dict[str, Any]:
-    """Measure ``steps`` decision steps per flight mode (random valid actions)."""
+def run_env_benchmark(config: RadioMappingConfig, steps: int = 40, seed: int = 0, threads: int = 1) -> dict[str, Any]:
+    """Measure ``steps`` decision steps per flight mode (random valid actions) on ``threads``
+    torch threads (1: the one-core figure PPO's parallel environments each get)."""
+    import torch
+
+    torch.set_num_threads(threads)
+    if config.reconstructor == "bayes_unet":  # it sets torch's thread count itself
+        config = replace(config, reconstructor_kwargs={"threads": threads, **config.reconstructor_kwargs})
     rows = []
     for mode in ("mujoco", "kinematic"):
         env = RadioMappingEnv(replace(config, flight_mode=mode))
@@ -51,6 +57,7 @@ def run_env_benchmark(config: RadioMappingConfig, steps: int = 40, seed: int = 0
         "dataset": config.dataset,
         "split": config.split,
         "reconstructor": config.reconstructor,
+        "torch_threads": threads,
         "camera": {"resolution": list(config.camera.resolution), "min_move_m": config.camera.min_move_m},
         "rows": rows,
     }
@@ -59,7 +66,8 @@ def run_env_benchmark(config: RadioMappingConfig, steps: int = 40, seed: int = 0
 def env_benchmark_markdown(result: dict[str, Any]) -> str:
     keys = list(result["rows"][0]["shares"])
     lines = [
-        f"Reconstructor {result['reconstructor']}, dataset {result['dataset']} ({result['split']}).",
+        f"Reconstructor {result['reconstructor']}, dataset {result['dataset']} ({result['split']}), "
+        f"{result['torch_threads']} torch thread(s).",
         "",
         "| mode | steps/s | " + " | ".join(keys) + " |",
         "|---|---|" + "---|" * len(keys),

@@ -31,7 +31,8 @@ class PPOConfig:
 
     Attributes:
         env: The environment (its split is the training split).
-        eval_split: Split of the held-out evaluation episodes.
+        eval_split: Split of the held-out evaluation episodes (its fixed closed-loop episodes, or
+            seeded draws where it has none).
         eval_episodes: Held-out episodes per evaluation.
         out_dir: Where the agent goes.
         total_steps: Environment steps to train for.
@@ -106,12 +107,16 @@ def train_policy(cfg: PPOConfig, resume: bool = True) -> dict[str, Any]:
     from uram_sim.policy.sb3_policy import CandidatePolicy
 
     torch.set_num_threads(1)
+    if cfg.env.reconstructor == "bayes_unet":  # one thread per environment process
+        cfg = replace(cfg, env=replace(cfg.env, reconstructor_kwargs={"threads": 1, **cfg.env.reconstructor_kwargs}))
     out = Path(cfg.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     factories = [_make_env(cfg.env, cfg.seed + i) for i in range(cfg.n_envs)]
     venv = SubprocVecEnv(factories) if cfg.n_envs > 1 else DummyVecEnv(factories)
     eval_cfg = replace(cfg.env, split=cfg.eval_split)
     held_out = RadioMappingEnv(eval_cfg).episodes[: cfg.eval_episodes]
+    if not held_out:  # a split without fixed closed-loop episodes: seeded draws, the same every time
+        held_out = [{"id": None, "seed": 10_000 + i} for i in range(cfg.eval_episodes)]
     ckpt = out / "checkpoint.zip"
     ppo_kwargs = {
         "learning_rate": cfg.learning_rate,

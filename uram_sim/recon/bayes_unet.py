@@ -26,6 +26,7 @@ def load_model(path: str | Path) -> tuple[BayesianUNet, dict]:
     cfg = record["unet"]
     model = BayesianUNet(UNetConfig(**{**cfg, "multipliers": tuple(cfg["multipliers"])}))
     model.load_state_dict(record["state_dict"])
+    model.to(memory_format=torch.channels_last)
     model.eval()
     return model, record
 

@@ -192,7 +192,7 @@ def train_spectrum_surveying(
             losses = []
             for b in range(math.ceil(len(order) / cfg.batch_size)):
                 idx = order[b * cfg.batch_size : (b + 1) * cfg.batch_size]
-                x, target, valid = make_inputs(maps, idx, 1 - ratio, tcfg, grid, rng)
+                x, target, valid = make_inputs(maps, idx, 1 - ratio, tcfg, grid, rng, augment=tcfg.augment)
                 xs = ss_inputs(x, heights)
                 mean, std = net(xs)
                 if cfg.loss == "reference":

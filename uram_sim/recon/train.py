@@ -52,6 +52,7 @@ class TrainConfig:
         geometry_patch: Side of the geometric mask's patches [cells].
         geometry_keep: Range of p_g, the keep probability of a patch.
         input_noise_db: Gaussian noise on observed radio values, as the scanner adds [dB].
+        nll_beta: β of the β-NLL (0: the paper's plain heteroscedastic NLL); see ``gaussian_nll``.
         augment: Rotate (by multiples of 90°) and mirror each training map at random; the
             physics does not change under these symmetries of the square scene.
         val_fraction: Share of the training scenes held out for validation and η.
@@ -71,6 +72,7 @@ class TrainConfig:
     geometry_patch: int = 5
     geometry_keep: tuple[float, float] = (0.0, 1.0)
     input_noise_db: float = 2.0
+    nll_beta: float = 0.5
     augment: bool = True
     val_fraction: float = 0.1
     unet: UNetConfig = field(default_factory=UNetConfig)
@@ -212,7 +214,7 @@ def train_bayes_unet(cfg: TrainConfig, resume: bool = True, progress: bool = Tru
     train, val = _subset(maps, ~is_val), _subset(maps, is_val)
     if len(train.target) == 0:
         raise ValueError("no training maps left after the validation split; lower val_fraction")
-    model = BayesianUNet(cfg.unet)
+    model = BayesianUNet(cfg.unet).to(memory_format=torch.channels_last)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.learning_rate)
     steps_per_epoch = max(1, math.ceil(len(train.target) / cfg.batch_size))
     total_steps = cfg.epochs * steps_per_epoch
@@ -242,8 +244,8 @@ def train_bayes_unet(cfg: TrainConfig, resume: bool = True, progress: bool = Tru
                 group["lr"] = 0.5 * cfg.learning_rate * (1 + math.cos(math.pi * step / total_steps))
             idx = order[b * cfg.batch_size : (b + 1) * cfg.batch_size]
             x, target, valid = make_inputs(train, idx, keep, cfg, grid, rng, augment=cfg.augment)
-            mean, logvar = model(x)
-            loss = gaussian_nll(mean, logvar, target, valid)
+            mean, logvar = model(x.contiguous(memory_format=torch.channels_last))
+            loss = gaussian_nll(mean, logvar, target, valid, beta=cfg.nll_beta)
             opt.zero_grad()
             loss.backward()
             opt.step()
