@@ -116,6 +116,7 @@ def test_the_demo_writes_a_video_a_verified_recording_and_a_summary(tmp_path):
     assert summary["distance_m"] <= 100.0 + 1e-6 and summary["rmse"] > 0 and summary["planner"] == "greedy"
     assert (tmp_path / "episode.mp4").stat().st_size > 10_000
     assert (tmp_path / "belief.png").read_bytes()[:4] == b"\x89PNG"
+    assert (tmp_path / "episode.png").read_bytes()[:4] == b"\x89PNG"
     rerun = Path(sys.executable).parent / "rerun"
     check = subprocess.run([str(rerun), "rrd", "verify", str(tmp_path / "episode.rrd")], capture_output=True, text=True)
     assert check.returncode == 0, check.stderr

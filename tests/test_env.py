@@ -115,3 +115,15 @@ def test_every_planner_flies_an_episode(name):
         assert not info.get("invalid_action")
         done = term or trunc
     assert info["distance_m"] <= 150.0 + 1e-6 and not info["crashed"]
+
+
+def test_a_step_with_no_valid_candidate_ends_the_episode_where_it_is():
+    from uram_sim.planning.prm import Candidates
+
+    env = RadioMappingEnv(_config())
+    env.reset(seed=4)
+    here = env.position_m
+    env.candidates = Candidates(np.tile(here, (16, 1)), np.zeros(16, bool))  # nowhere known to be safe
+    _, reward, term, _, info = env.step(0)
+    assert term and info["stuck"] and reward == 0.0 and info["distance_m"] == 0.0
+    assert np.allclose(env.position_m, here)

@@ -405,7 +405,7 @@ def _episode_env(args: argparse.Namespace) -> Any:
 
     return RadioMappingConfig(
         dataset=args.dataset,
-        split="eval",
+        split=args.split,
         budget_km=args.budget_km,
         reconstructor=args.reconstructor,
         flight_mode=args.flight_mode,
@@ -633,6 +633,7 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--budget-km", type=_positive, default=1.0)
         p.add_argument("--flight-mode", choices=("mujoco", "kinematic"), default="mujoco")
         p.add_argument("--seed", type=int, default=0, help="episode seed when the split has no fixed episodes")
+        p.add_argument("--split", default="eval", help="eval (the fixed closed-loop episodes), rl or train (drawn)")
 
     render = verbs.add_parser("render", help="fly one closed-loop episode to an MP4, a Rerun .rrd and a summary")
     episode_args(render, "ppo", "bayes_unet", "uram-150")

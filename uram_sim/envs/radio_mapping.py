@@ -138,7 +138,9 @@ class RadioMappingEnv(gym.Env):
     ## Episode End
 
     Terminated when the budget is spent (the last segment is cut at the remaining budget, so
-    no episode exceeds it), on a crash, or when no candidate is valid.
+    no episode exceeds it), on a crash, or when no candidate is valid (``info["stuck"]``; a
+    step taken then ends the episode where it is). A drawn start whose first view offers no
+    valid candidate is drawn again, up to 10 times.
 
     ## Arguments
 
@@ -207,15 +209,28 @@ class RadioMappingEnv(gym.Env):
             start = None
         self.scene = self._load(scene_id)
         self.tx, self.episode_id = tx, episode_id
-        if start is None:
-            start = np.array(
-                start_position(self.scene.city, int(rng.integers(2**31 - 1)), self.config.start_altitude_m)
-            )
         field = self.scene.shard.field(tx)
         self.truth = normalize_gain_db(field.gain_db).astype(np.float32)
         self.scanner = SpectrumScanner(
             field, self.config.scanner, self.scene.valid, np.random.default_rng(int(rng.integers(2**31 - 1)))
         )
+        # a drawn start is drawn again (up to 10 times) where the first view offers no safe candidate
+        for _ in range(10 if start is None else 1):
+            here = start
+            if here is None:
+                here = np.array(
+                    start_position(self.scene.city, int(rng.integers(2**31 - 1)), self.config.start_altitude_m)
+                )
+            self._begin_at(here)
+            if self.candidates.valid.any():
+                break
+        self.samples.append(self.scanner.sample(np.array([0.0, 1e-6]), np.stack([here, here])))
+        self._update_belief()
+        self.sigma0 = self.sigma
+        return self._obs(), self._info()
+
+    def _begin_at(self, start: np.ndarray) -> None:
+        """Put the drone at ``start`` with an empty map, take its first depth frame and draw candidates."""
         if self._sim is not None:
             self._sim.close()
         sim_scene = self.scene.sim_scene
@@ -230,11 +245,7 @@ class RadioMappingEnv(gym.Env):
         self.flown_m, self.steps, self.crashed = 0.0, 0, False
         self.last_trajectory = Trajectory.empty()
         self._fuse([self._sim.camera.capture(self._sim.data, 0.0)])
-        self.samples.append(self.scanner.sample(np.array([0.0, 1e-6]), np.stack([start, start])))
-        self._update_belief()
-        self.sigma0 = self.sigma
         self._new_candidates()
-        return self._obs(), self._info()
 
     def close(self) -> None:
         if self._sim is not None:
@@ -245,6 +256,8 @@ class RadioMappingEnv(gym.Env):
 
     def step(self, action: int) -> tuple[dict, float, bool, bool, dict]:
         a = int(action)
+        if not self.candidates.valid.any():  # nowhere known to be safe to go: the episode ends here
+            return self._obs(), 0.0, True, False, self._info(stuck=True)
         if not self.candidates.valid[a]:
             return self._obs(), -self.config.invalid_action_penalty, False, False, self._info(invalid_action=True)
         sim = self._sim

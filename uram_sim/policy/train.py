@@ -13,6 +13,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+import os
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -106,7 +107,8 @@ def train_policy(cfg: PPOConfig, resume: bool = True) -> dict[str, Any]:
 
     from uram_sim.policy.sb3_policy import CandidatePolicy
 
-    torch.set_num_threads(1)
+    # the learner's updates run while the environment processes wait, so they get every core
+    torch.set_num_threads(max(1, os.cpu_count() or 1))
     if cfg.env.reconstructor == "bayes_unet":  # one thread per environment process
         cfg = replace(cfg, env=replace(cfg.env, reconstructor_kwargs={"threads": 1, **cfg.env.reconstructor_kwargs}))
     out = Path(cfg.out_dir)
@@ -131,6 +133,7 @@ def train_policy(cfg: PPOConfig, resume: bool = True) -> dict[str, Any]:
         "n_steps": max(1, cfg.n_steps // cfg.n_envs),
         "seed": cfg.seed,
         "device": "cpu",
+        "verbose": 1,  # a table per rollout: the training's progress
     }
     if resume and ckpt.is_file():
         model = PPO.load(ckpt, env=venv, device="cpu")

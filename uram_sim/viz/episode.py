@@ -24,7 +24,7 @@ import numpy as np
 
 from uram_sim.city.grid import GridSpec
 from uram_sim.envs.rollout import EpisodeResult
-from uram_sim.fileio import atomic_path
+from uram_sim.fileio import atomic_path, atomic_write_bytes
 from uram_sim.sim.flight import Trajectory
 from uram_sim.sim.scene import CHASE_CAMERA, SimScene
 from uram_sim.viz.video import add_path
@@ -91,7 +91,7 @@ def _panels(
             if k == 0:
                 ax.set_ylabel(name, fontsize=7)
     fig.suptitle(title, fontsize=7)
-    fig.tight_layout(pad=0.3)
+    fig.tight_layout(pad=0.3, rect=(0, 0, 1, 0.95))
     fig.canvas.draw()
     image = np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
     h = image.shape[0]
@@ -129,6 +129,7 @@ def write_episode_video(
     grid: GridSpec,
     path: str | os.PathLike[str],
     config: EpisodeVideoConfig | None = None,
+    poster_path: str | os.PathLike[str] | None = None,
 ) -> Path:
     """Render an episode flown with ``keep_history=True`` to an MP4 (H.264), written atomically.
 
@@ -139,6 +140,7 @@ def write_episode_video(
         grid: The field's grid.
         path: Output ``.mp4``.
         config: Frame rate, speed-up and sizes.
+        poster_path: Also write the last frame here as a PNG (a picture of the episode).
 
     Raises:
         ValueError: the episode has no history (fly it with ``keep_history=True``).
@@ -154,6 +156,7 @@ def write_episode_video(
     renderer = mujoco.Renderer(model, ch, cw)
     flown = Trajectory.concatenate([h.trajectory for h in result.history])
     out = Path(path)
+    last_frame = np.zeros((16, 16, 3), np.uint8)
     try:
         with atomic_path(out) as tmp:
             writer = imageio.get_writer(
@@ -206,11 +209,16 @@ def write_episode_video(
                         chase = renderer.render().copy()
                         frame_panel = panel.copy()
                         _dot(frame_panel, maps, grid, traj.pos_m[i, :2], (255, 40, 40))
-                        writer.append_data(_compose(chase, frame_panel))
+                        last_frame = _compose(chase, frame_panel)
+                        writer.append_data(last_frame)
             finally:
                 writer.close()
     finally:
         renderer.close()
+    if poster_path is not None:
+        buffer = io.BytesIO()
+        imageio.imwrite(buffer, last_frame, format="png")
+        atomic_write_bytes(poster_path, buffer.getvalue())
     return out
 
 

@@ -75,9 +75,16 @@ def render_episode(cfg: RenderConfig, progress: Any = print) -> dict[str, Any]:
         if cfg.video:
             written.append(
                 write_episode_video(
-                    env.scene.sim_scene, result, env.truth, env.grid, out / "episode.mp4", cfg.video_config
+                    env.scene.sim_scene,
+                    result,
+                    env.truth,
+                    env.grid,
+                    out / "episode.mp4",
+                    cfg.video_config,
+                    poster_path=out / "episode.png",
                 )
             )
+            written.append(out / "episode.png")
         if cfg.recording:
             written.append(write_episode_recording(env.scene.city, result, env.truth, env.grid, out / "episode.rrd"))
     env.close()
