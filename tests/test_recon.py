@@ -66,6 +66,17 @@ def test_augmented_minibatches_keep_radio_targets_and_geometry_together(fixture_
     assert sorted(turned[1].flatten().tolist()) == pytest.approx(sorted(plain[1].flatten().tolist()))
 
 
+def test_flight_shaped_masks_range_from_short_local_flights_to_the_curriculum_rate(fixture_maps):
+    from uram_sim.recon.train import make_inputs
+
+    cfg = TrainConfig(dataset="fixture", trajectory_mask_prob=1.0, trajectory_keep_min=0.01)
+    idx = np.repeat(np.arange(len(fixture_maps.target)), 8)
+    x, _, valid = make_inputs(fixture_maps, idx, 0.2, cfg, GRID, np.random.default_rng(0))
+    layers = fixture_maps.target.shape[1]
+    share = x[:, layers : 2 * layers].sum(dim=(1, 2, 3)) / valid.sum(dim=(1, 2, 3))
+    assert share.min() < 0.05 and share.max() > 0.1 and share.max() < 0.3
+
+
 def test_beta_nll_rescales_the_mean_gradient_by_the_variance():
     from uram_sim.recon.unet import gaussian_nll
 

@@ -179,7 +179,7 @@ class EpisodeStore:
 
 # --- one episode in a worker ----------------------------------------------------------------
 
-_ENVS: dict[tuple, RadioMappingEnv] = {}
+_ENVS: dict[tuple[str], RadioMappingEnv] = {}
 _PLANNERS: dict[str, Any] = {}
 
 
@@ -198,12 +198,14 @@ def run_task(base: RadioMappingConfig, task: Task, threads: int) -> dict[str, An
     cfg = replace(
         base, split="eval", budget_km=task.budget_km, reconstructor=task.reconstructor, reconstructor_kwargs=kwargs
     )
-    key = (task.reconstructor, task.budget_km)
+    key = (repr(cfg),)  # the whole config: a process may serve several runs
     if key not in _ENVS:
         _ENVS[key] = RadioMappingEnv(cfg)
     if task.planner not in _PLANNERS:
         _PLANNERS[task.planner] = make_planner(task.planner)
     result = run_episode(_ENVS[key], _PLANNERS[task.planner], seed=task.seed, episode=task.episode)
+    if len(_ENVS) > 8:  # keep a worker's memory bounded when a run has many cells
+        _ENVS.pop(next(iter(_ENVS))).close()
     return {"key": task.key} | result.row()
 
 

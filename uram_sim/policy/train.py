@@ -140,8 +140,10 @@ def train_policy(cfg: PPOConfig, resume: bool = True) -> dict[str, Any]:
     else:
         model = PPO(CandidatePolicy, venv, **ppo_kwargs)
     atomic_write_text(out / "train_config.json", json.dumps(asdict(cfg), indent=1, default=str) + "\n")
-    evals: list[dict[str, Any]] = _read_csv(out / "eval.csv")
-    progress: list[dict[str, Any]] = _read_csv(out / "progress.csv")
+    resumed = resume and ckpt.is_file()
+    # a resumed run keeps the logs up to its checkpoint; a fresh one starts them again
+    evals = [r for r in _read_csv(out / "eval.csv") if resumed and r["step"] <= model.num_timesteps]
+    progress = [r for r in _read_csv(out / "progress.csv") if resumed and r["step"] <= model.num_timesteps]
 
     class Periodic(BaseCallback):
         def _on_step(self) -> bool:

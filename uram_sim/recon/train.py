@@ -49,6 +49,9 @@ class TrainConfig:
         learning_rate: Adam's initial step; cosine annealing to 0.
         mask_ratio: Masking-ratio curriculum, linear from the first to the second value.
         trajectory_mask_prob: Share of minibatch maps with a flight-shaped radio mask.
+        trajectory_keep_min: A flight-shaped mask observes a share of the valid cells drawn
+            log-uniformly between this and the curriculum's keep rate, so the network also sees
+            the short, local flights a closed-loop episode starts with (and is unsure far from them).
         geometry_patch: Side of the geometric mask's patches [cells].
         geometry_keep: Range of p_g, the keep probability of a patch.
         input_noise_db: Gaussian noise on observed radio values, as the scanner adds [dB].
@@ -69,6 +72,7 @@ class TrainConfig:
     learning_rate: float = 1e-3
     mask_ratio: tuple[float, float] = (0.8, 0.98)
     trajectory_mask_prob: float = 0.5
+    trajectory_keep_min: float = 0.002
     geometry_patch: int = 5
     geometry_keep: tuple[float, float] = (0.0, 1.0)
     input_noise_db: float = 2.0
@@ -141,7 +145,9 @@ def make_inputs(
             k, flip = int(rng.integers(4)), bool(rng.integers(2))
             target, valid, height = (_symmetry(a, k, flip) for a in (target, valid, height))
         if rng.random() < cfg.trajectory_mask_prob:
-            radio_mask = trajectory_radio_mask(valid, grid, keep, rng)
+            lo = min(cfg.trajectory_keep_min, keep)
+            share = math.exp(rng.uniform(math.log(lo), math.log(keep)))
+            radio_mask = trajectory_radio_mask(valid, grid, share, rng)
         else:
             radio_mask = iid_radio_mask(valid, keep, rng)
         noisy = target + rng.normal(0, cfg.input_noise_db / CLIP_DB, size=radio_mask.shape)

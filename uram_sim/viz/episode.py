@@ -149,7 +149,7 @@ def write_episode_video(
     if not result.history or result.start_mean is None or result.start_uncertainty is None:
         raise ValueError("the episode has no history to render; run it with run_episode(..., keep_history=True)")
     start_mean, start_uncertainty = result.start_mean, result.start_uncertainty
-    u_max = float(max(start_uncertainty.max(), 1e-6))
+    u_max = float(max(np.percentile(start_uncertainty, 99), 1e-6))  # a few extreme cells saturate
     model = scene.model
     data = mujoco.MjData(model)
     ch, cw = cfg.chase_px
@@ -198,8 +198,10 @@ def write_episode_video(
                         data.qpos[3:7] = traj.quat_wxyz[i]
                         mujoco.mj_forward(model, data)
                         renderer.update_scene(data, camera=CHASE_CAMERA)
+                        # the last 15 s of the flown path (older lines clutter the chase view)
+                        i0 = int(np.searchsorted(flown.t_s, t - 15.0))
                         j = int(np.searchsorted(flown.t_s, t, side="right"))
-                        add_path(renderer.scene, flown.pos_m[:j:5], (0.1, 0.9, 1.0, 1.0), 4.0)
+                        add_path(renderer.scene, flown.pos_m[i0:j:5], (0.1, 0.9, 1.0, 1.0), 2.0)
                         add_path(
                             renderer.scene,
                             np.array([traj.pos_m[i], step.candidates_m[step.chosen]]),
