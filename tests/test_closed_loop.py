@@ -126,3 +126,23 @@ def test_planner_registry_lists_the_policy_and_explains_a_missing_one(tmp_path):
     assert {"random", "greedy", "lawnmower", "cmaes", "mcts", "ppo"} <= set(available_planners())
     with pytest.raises(FileNotFoundError, match="uram-sim train policy"):
         make_planner("ppo", path=tmp_path / "none.zip")
+
+
+def test_field_test_script_compares_the_tour_with_a_lawnmower_from_the_same_start(tmp_path):
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[1] / "scripts" / "field_test.py"
+    spec = importlib.util.spec_from_file_location("field_test", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    argv = ["--dataset", "fixture", "--reconstructor", "idw", "--initial-m", "50", "--refine-m", "60"]
+    assert module.main([*argv, "--flight-mode", "kinematic", "--workers", "1", "--out-dir", str(tmp_path)]) == 0
+    summary = json.loads((tmp_path / "field_test.json").read_text())
+    assert summary["episodes"] == 2 and "lawnmower of the same length" in (tmp_path / "field_test.md").read_text()
+    rows = {(r["planner"], r["episode"]): r for r in EpisodeStore(tmp_path / "episodes.jsonl").rows()}
+    for ep in ("e000", "e001"):
+        tour, mower = rows[("field_tour", ep)], rows[("field_lawnmower", ep)]
+        k = next(i for i, d in enumerate(tour["distance_per_step_m"]) if d >= 50)
+        # the same initial flight: identical until the refinement starts
+        assert tour["rmse_per_step"][: k + 1] == mower["rmse_per_step"][: k + 1]
+        assert tour["distance_m"] == pytest.approx(110.0) and mower["distance_m"] == pytest.approx(110.0)

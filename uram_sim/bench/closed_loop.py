@@ -72,6 +72,7 @@ class ClosedLoopConfig:
         workers: Episodes in parallel in a local process pool.
         executor: ``"local"`` or ``"ray"``.
         threads: Torch threads per worker.
+        planner_kwargs: Arguments per planner name (e.g. ``{"field_tour": {"initial_m": 300}}``).
     """
 
     dataset: str = "uram-150"
@@ -85,6 +86,7 @@ class ClosedLoopConfig:
     workers: int = 2
     executor: str = "local"
     threads: int = 1
+    planner_kwargs: dict[str, dict[str, Any]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         for name, values in (
@@ -189,7 +191,9 @@ def _init_worker(threads: int) -> None:
     torch.set_num_threads(threads)
 
 
-def run_task(base: RadioMappingConfig, task: Task, threads: int) -> dict[str, Any]:
+def run_task(
+    base: RadioMappingConfig, task: Task, threads: int, planner_kwargs: dict[str, Any] | None = None
+) -> dict[str, Any]:
     """Fly one task's episode (in a worker; environments and planners are cached per process)."""
     _init_worker(threads)
     kwargs = dict(base.reconstructor_kwargs)
@@ -201,12 +205,13 @@ def run_task(base: RadioMappingConfig, task: Task, threads: int) -> dict[str, An
     key = (repr(cfg),)  # the whole config: a process may serve several runs
     if key not in _ENVS:
         _ENVS[key] = RadioMappingEnv(cfg)
-    if task.planner not in _PLANNERS:
-        _PLANNERS[task.planner] = make_planner(task.planner)
-    result = run_episode(_ENVS[key], _PLANNERS[task.planner], seed=task.seed, episode=task.episode)
+    planner_key = f"{task.planner}|{planner_kwargs!r}"
+    if planner_key not in _PLANNERS:
+        _PLANNERS[planner_key] = make_planner(task.planner, **(planner_kwargs or {}))
+    result = run_episode(_ENVS[key], _PLANNERS[planner_key], seed=task.seed, episode=task.episode)
     if len(_ENVS) > 8:  # keep a worker's memory bounded when a run has many cells
         _ENVS.pop(next(iter(_ENVS))).close()
-    return {"key": task.key} | result.row()
+    return {"key": task.key} | result.row() | {"planner": task.planner}  # the name the table is keyed by
 
 
 def run_closed_loop(cfg: ClosedLoopConfig, progress: bool = True) -> dict[str, Any]:
@@ -221,7 +226,7 @@ def run_closed_loop(cfg: ClosedLoopConfig, progress: bool = True) -> dict[str, A
     atomic_write_text(out / "config.json", json.dumps(asdict(cfg) | {"env": asdict(env)}, indent=1) + "\n")
     bar = tqdm(total=len(tasks), initial=len(tasks) - len(pending), desc="closed loop", disable=not progress)
     t0 = time.perf_counter()
-    work = [(env, t, cfg.threads) for t in pending]
+    work = [(env, t, cfg.threads, cfg.planner_kwargs.get(t.planner, {})) for t in pending]
     for row in run_tasks(run_task, work, executor=cfg.executor, workers=cfg.workers):
         store.append(row)
         bar.update(1)

@@ -236,7 +236,8 @@ def field_test_planner(refinement: str, initial_m: float = 200.0) -> PhasedPlann
     """The field-test analogue's planner: ``initial_m`` of random flight (the initial samples),
     then ``refinement`` (``uncertainty_tour`` or ``lawnmower``)."""
     then = UncertaintyTourPlanner() if refinement == "uncertainty_tour" else make_planner(refinement)
-    return PhasedPlanner(RandomPlanner(), then, initial_m, name=f"field_{refinement}")
+    name = "field_tour" if refinement == "uncertainty_tour" else f"field_{refinement}"
+    return PhasedPlanner(RandomPlanner(), then, initial_m, name=name)
 
 
 def _load_builtins() -> None:
