@@ -11,7 +11,8 @@ reports are rewritten from that store at the end:
   dB), the mean's 95 % confidence interval, final Σ, crashes, flown distance, steps;
 - ``table.md``: the paper's Table "RMSE for Budgets, Planners, and Reconstructors", then
   paired differences against the reference planner (same episodes, per episode);
-- ``rmse_vs_budget.png`` and ``rmse_vs_step.png``.
+- ``rmse_vs_budget.png`` and ``rmse_vs_step.png`` (mean RMSE per decision step at the largest budget;
+  an episode that has ended keeps its final RMSE).
 """
 
 from __future__ import annotations
@@ -134,12 +135,13 @@ def episode_list(cfg: ClosedLoopConfig) -> list[dict[str, Any]]:
 
 def plan_tasks(cfg: ClosedLoopConfig) -> list[Task]:
     """Every (episode, planner, reconstructor, budget) the configuration asks for."""
+    episodes = episode_list(cfg)
     return [
         Task(ep["id"], int(ep["seed"]), planner, recon, float(budget))
         for budget in cfg.budgets_km
         for recon in cfg.reconstructors
         for planner in cfg.planners
-        for ep in episode_list(cfg)
+        for ep in episodes
     ]
 
 
@@ -168,11 +170,15 @@ class EpisodeStore:
                     ) from None
         return rows
 
-    def append(self, row: dict[str, Any]) -> None:
-        self.path.parent.mkdir(parents=True, exist_ok=True)
+    def repair(self) -> None:
+        """Drop a torn last line (a crash mid-write), so that appending continues a clean store."""
         text = self.path.read_text(encoding="utf-8") if self.path.is_file() else ""
-        if text and not text.endswith("\n"):  # drop a torn last line before appending
+        if text and not text.endswith("\n"):
             atomic_write_text(self.path, text[: text.rfind("\n") + 1])
+
+    def append(self, row: dict[str, Any]) -> None:
+        """Add one finished episode (call :meth:`repair` once before a run appends)."""
+        self.path.parent.mkdir(parents=True, exist_ok=True)
         with self.path.open("a", encoding="utf-8") as f:
             f.write(json.dumps(row) + "\n")
             f.flush()
@@ -181,7 +187,7 @@ class EpisodeStore:
 
 # --- one episode in a worker ----------------------------------------------------------------
 
-_ENVS: dict[tuple[str], RadioMappingEnv] = {}
+_ENVS: dict[str, RadioMappingEnv] = {}
 _PLANNERS: dict[str, Any] = {}
 
 
@@ -196,13 +202,8 @@ def run_task(
 ) -> dict[str, Any]:
     """Fly one task's episode (in a worker; environments and planners are cached per process)."""
     _init_worker(threads)
-    kwargs = dict(base.reconstructor_kwargs)
-    if task.reconstructor == "bayes_unet":  # it sets torch's thread count itself
-        kwargs.setdefault("threads", threads)
-    cfg = replace(
-        base, split="eval", budget_km=task.budget_km, reconstructor=task.reconstructor, reconstructor_kwargs=kwargs
-    )
-    key = (repr(cfg),)  # the whole config: a process may serve several runs
+    cfg = replace(base, split="eval", budget_km=task.budget_km, reconstructor=task.reconstructor)
+    key = repr(cfg)  # the whole config: a process may serve several runs
     if key not in _ENVS:
         _ENVS[key] = RadioMappingEnv(cfg)
     planner_key = f"{task.planner}|{planner_kwargs!r}"
@@ -219,6 +220,7 @@ def run_closed_loop(cfg: ClosedLoopConfig, progress: bool = True) -> dict[str, A
     out = Path(cfg.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     store = EpisodeStore(out / "episodes.jsonl")
+    store.repair()
     tasks = plan_tasks(cfg)
     done = {r["key"] for r in store.rows()}
     pending = [t for t in tasks if t.key not in done]

@@ -22,8 +22,6 @@ def run_env_benchmark(config: RadioMappingConfig, steps: int = 40, seed: int = 0
     import torch
 
     torch.set_num_threads(threads)
-    if config.reconstructor == "bayes_unet":  # it sets torch's thread count itself
-        config = replace(config, reconstructor_kwargs={"threads": threads, **config.reconstructor_kwargs})
     rows = []
     for mode in ("mujoco", "kinematic"):
         env = RadioMappingEnv(replace(config, flight_mode=mode))

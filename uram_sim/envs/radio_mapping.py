@@ -227,7 +227,7 @@ class RadioMappingEnv(gym.Env):
         self.samples.append(self.scanner.sample(np.array([0.0, 1e-6]), np.stack([here, here])))
         self._update_belief()
         self.sigma0 = self.sigma
-        return self._obs(), self._info()
+        return self._observe(), self._info()
 
     def _begin_at(self, start: np.ndarray) -> None:
         """Put the drone at ``start`` with an empty map, take its first depth frame and draw candidates."""
@@ -257,9 +257,9 @@ class RadioMappingEnv(gym.Env):
     def step(self, action: int) -> tuple[dict, float, bool, bool, dict]:
         a = int(action)
         if not self.candidates.valid.any():  # nowhere known to be safe to go: the episode ends here
-            return self._obs(), 0.0, True, False, self._info(stuck=True)
+            return self._observation, 0.0, True, False, self._info(stuck=True)
         if not self.candidates.valid[a]:
-            return self._obs(), -self.config.invalid_action_penalty, False, False, self._info(invalid_action=True)
+            return self._observation, -self.config.invalid_action_penalty, False, False, self._info(invalid_action=True)
         sim = self._sim
         t0, cam0 = time.perf_counter(), sim.camera_seconds
         start = sim.position_m
@@ -296,7 +296,7 @@ class RadioMappingEnv(gym.Env):
         self.steps += 1
         if outcome is Outcome.CRASHED:
             self.crashed = True
-            return self._obs(), -self.config.crash_penalty, True, False, self._info(crash_with=crash_with)
+            return self._observe(), -self.config.crash_penalty, True, False, self._info(crash_with=crash_with)
         exhausted = self.budget_left_m == 0.0
         if exhausted:
             reward = -self.config.reward_beta * self.sigma / max(self.sigma0, 1e-12)
@@ -306,7 +306,7 @@ class RadioMappingEnv(gym.Env):
         self._new_candidates()
         self.timings["prm"] += time.perf_counter() - t5
         stuck = not self.candidates.valid.any()
-        return self._obs(), float(reward), bool(exhausted or stuck), False, self._info(stuck=stuck)
+        return self._observe(), float(reward), bool(exhausted or stuck), False, self._info(stuck=stuck)
 
     @property
     def position_m(self) -> np.ndarray:
@@ -326,7 +326,7 @@ class RadioMappingEnv(gym.Env):
             occupancy=self.occupancy,
             prm_radius_m=self.config.radius_m,
             altitude_band_m=self.config.altitude_band_m,
-            observation=self._obs(),
+            observation=self._observation,
         )
 
     def action_masks(self) -> np.ndarray:
@@ -375,6 +375,12 @@ class RadioMappingEnv(gym.Env):
         self.candidates = sample_candidates(
             self._sim.position_m, self.occupancy, self.scene.city.extent_m, self.prm, self.np_random
         )
+
+    def _observe(self) -> dict[str, np.ndarray]:
+        """The observation of the current state, kept until the state changes (the planners
+        read it through :meth:`planner_input` without computing it again)."""
+        self._observation = self._obs()
+        return self._observation
 
     def _obs(self) -> dict[str, np.ndarray]:
         x0, y0, x1, y1 = self.scene.city.extent_m

@@ -4,7 +4,6 @@ held-out evaluation, the closed-loop benchmark, episode rendering and the demo).
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -109,7 +108,6 @@ def run_episode(
     seed: int,
     episode: str | None = None,
     keep_history: bool = False,
-    on_step: Callable[[RadioMappingEnv, StepRecord | None], None] | None = None,
 ) -> EpisodeResult:
     """Fly one episode: reset, then let ``planner`` choose until the episode ends.
 
@@ -119,7 +117,6 @@ def run_episode(
         seed: Seed of the episode (and of the planner).
         episode: A closed-loop episode id of the manifest to replay; ``None`` draws one from the seed.
         keep_history: Keep a :class:`StepRecord` per step (for rendering).
-        on_step: Called after ``reset`` (with ``None``) and after every step (with its record).
     """
     t0 = time.perf_counter()
     _, info = env.reset(seed=seed, options={"episode": episode} if episode is not None else None)
@@ -129,9 +126,7 @@ def run_episode(
     history: list[StepRecord] = []
     start_m = [float(v) for v in env.position_m]
     start_belief = (env.belief.mean.copy(), env.belief.uncertainty.copy()) if keep_history else (None, None)
-    if on_step is not None:
-        on_step(env, None)
-    done, stuck = not env.action_masks().any(), not env.action_masks().any()
+    done = stuck = not env.action_masks().any()
     while not done:
         state = env.planner_input()
         action = planner.choose(state)
@@ -142,8 +137,7 @@ def run_episode(
         sigma.append(info["sigma"])
         dist.append(info["distance_m"])
         stuck = bool(info.get("stuck", False))
-        record = None
-        if keep_history or on_step is not None:
+        if keep_history:
             samples = env.samples[-1]
             record = StepRecord(
                 step=info["steps"],
@@ -161,10 +155,7 @@ def run_episode(
                 mean=env.belief.mean.copy(),
                 uncertainty=env.belief.uncertainty.copy(),
             )
-            if keep_history:
-                history.append(record)
-        if on_step is not None:
-            on_step(env, record)
+            history.append(record)
         done = term or trunc
     cfg = env.config
     return EpisodeResult(

@@ -104,15 +104,15 @@ class GreedyPlanner:
         return int(idx[int(np.argmax(score))])
 
 
+@dataclass
 class RoutePlanner:
     """Base of the planners that plan a fixed route once per episode (at their first decision)
     and then follow it through the PRM: skip the route points within ``reach_m`` of the drone,
-    then take the valid candidate nearest the next one. Subclasses set ``reach_m`` and
+    then take the valid candidate nearest the next one. Subclasses define ``reach_m`` and
     implement ``plan_route``."""
 
-    reach_m: float
-    _route: list[np.ndarray]
-    _next: int
+    _route: list[np.ndarray] = field(default_factory=list, init=False, repr=False)
+    _next: int = field(default=0, init=False, repr=False)
 
     def reset(self, seed: int) -> None:
         self._route, self._next = [], 0
@@ -122,10 +122,11 @@ class RoutePlanner:
 
     def choose(self, state: PlannerInput) -> int:
         idx = valid_choices(state)
-        if not getattr(self, "_route", None):
+        if not self._route:
             self._route, self._next = self.plan_route(state) or [state.position_m.copy()], 0
         route = self._route
-        while self._next < len(route) - 1 and np.linalg.norm(route[self._next] - state.position_m) < self.reach_m:
+        reach_m: float = self.reach_m  # type: ignore[attr-defined]
+        while self._next < len(route) - 1 and np.linalg.norm(route[self._next] - state.position_m) < reach_m:
             self._next += 1
         d = np.linalg.norm(state.candidates_m[idx] - route[self._next], axis=1)
         return int(idx[int(np.argmin(d))])

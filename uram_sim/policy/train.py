@@ -72,9 +72,14 @@ class PPOConfig:
     seed: int = 0
 
 
-def _make_env(cfg: RadioMappingConfig, seed: int):
+def _make_env(cfg: RadioMappingConfig, seed: int, threads: int | None = None):
     def make() -> RadioMappingEnv:
         from stable_baselines3.common.monitor import Monitor
+
+        if threads is not None:  # an environment subprocess: one core each
+            import torch
+
+            torch.set_num_threads(threads)
 
         env = Monitor(RadioMappingEnv(cfg))
         env.reset(seed=seed)
@@ -109,11 +114,9 @@ def train_policy(cfg: PPOConfig, resume: bool = True) -> dict[str, Any]:
 
     # the learner's updates run while the environment processes wait, so they get every core
     torch.set_num_threads(max(1, os.cpu_count() or 1))
-    if cfg.env.reconstructor == "bayes_unet":  # one thread per environment process
-        cfg = replace(cfg, env=replace(cfg.env, reconstructor_kwargs={"threads": 1, **cfg.env.reconstructor_kwargs}))
     out = Path(cfg.out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    factories = [_make_env(cfg.env, cfg.seed + i) for i in range(cfg.n_envs)]
+    factories = [_make_env(cfg.env, cfg.seed + i, 1 if cfg.n_envs > 1 else None) for i in range(cfg.n_envs)]
     venv = SubprocVecEnv(factories) if cfg.n_envs > 1 else DummyVecEnv(factories)
     eval_cfg = replace(cfg.env, split=cfg.eval_split)
     held_out = RadioMappingEnv(eval_cfg).episodes[: cfg.eval_episodes]
@@ -135,12 +138,9 @@ def train_policy(cfg: PPOConfig, resume: bool = True) -> dict[str, Any]:
         "device": "cpu",
         "verbose": 1,  # a table per rollout: the training's progress
     }
-    if resume and ckpt.is_file():
-        model = PPO.load(ckpt, env=venv, device="cpu")
-    else:
-        model = PPO(CandidatePolicy, venv, **ppo_kwargs)
-    atomic_write_text(out / "train_config.json", json.dumps(asdict(cfg), indent=1, default=str) + "\n")
     resumed = resume and ckpt.is_file()
+    model = PPO.load(ckpt, env=venv, device="cpu") if resumed else PPO(CandidatePolicy, venv, **ppo_kwargs)
+    atomic_write_text(out / "train_config.json", json.dumps(asdict(cfg), indent=1, default=str) + "\n")
     # a resumed run keeps the logs up to its checkpoint; a fresh one starts them again
     evals = [r for r in _read_csv(out / "eval.csv") if resumed and r["step"] <= model.num_timesteps]
     progress = [r for r in _read_csv(out / "progress.csv") if resumed and r["step"] <= model.num_timesteps]

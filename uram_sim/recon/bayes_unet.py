@@ -38,13 +38,16 @@ class BayesUNetReconstructor:
     Args:
         model_path: A ``model.pt`` written by ``uram-sim train recon``.
         samples: MC passes S (default: the one stored with the model).
-        threads: Torch CPU threads.
+        threads: Torch CPU threads (``None``: leave torch's setting, which the caller owns).
     """
 
     name = "bayes_unet"
 
-    def __init__(self, model_path: str | Path = DEFAULT_MODEL, samples: int | None = None, threads: int = 2) -> None:
-        torch.set_num_threads(threads)
+    def __init__(
+        self, model_path: str | Path = DEFAULT_MODEL, samples: int | None = None, threads: int | None = None
+    ) -> None:
+        if threads is not None:
+            torch.set_num_threads(threads)
         self.model, record = load_model(model_path)
         self.eta = float(record["eta"])
         self.samples = int(samples or record.get("samples", 10))

@@ -104,6 +104,12 @@ def _panels(
     return image, maps
 
 
+def uncertainty_scale(start_uncertainty: np.ndarray) -> float:
+    """Top of the uncertainty colour scale: the 99th percentile of U before the first step (a
+    few extreme cells saturate instead of darkening every other one)."""
+    return float(max(np.percentile(start_uncertainty, 99), 1e-6))
+
+
 def _dot(image: np.ndarray, maps: list, grid: GridSpec, xy: np.ndarray, color: tuple[int, int, int]) -> None:
     x0, y0, x1, y1 = grid.extent_m
     for _, (c0, c1, r0, r1) in maps:
@@ -149,7 +155,7 @@ def write_episode_video(
     if not result.history or result.start_mean is None or result.start_uncertainty is None:
         raise ValueError("the episode has no history to render; run it with run_episode(..., keep_history=True)")
     start_mean, start_uncertainty = result.start_mean, result.start_uncertainty
-    u_max = float(max(np.percentile(start_uncertainty, 99), 1e-6))  # a few extreme cells saturate
+    u_max = uncertainty_scale(start_uncertainty)
     model = scene.model
     data = mujoco.MjData(model)
     ch, cw = cfg.chase_px
@@ -228,9 +234,7 @@ def belief_png(
     truth: np.ndarray, mean: np.ndarray, uncertainty: np.ndarray, grid: GridSpec, path_xy: np.ndarray
 ) -> bytes:
     """A PNG of the final truth / mean / uncertainty panels with the flown path (for summaries)."""
-    image, _ = _panels(
-        truth, mean, uncertainty, grid, path_xy, None, None, "", 480, float(max(uncertainty.max(), 1e-6))
-    )
+    image, _ = _panels(truth, mean, uncertainty, grid, path_xy, None, None, "", 480, uncertainty_scale(uncertainty))
     buffer = io.BytesIO()
     imageio.imwrite(buffer, image, format="png")
     return buffer.getvalue()

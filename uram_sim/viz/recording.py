@@ -25,6 +25,7 @@ from uram_sim.city.mesh import city_meshes
 from uram_sim.city.model import City
 from uram_sim.envs.rollout import EpisodeResult
 from uram_sim.fileio import atomic_path
+from uram_sim.viz.episode import uncertainty_scale
 
 
 def _colorize(values: np.ndarray, lo: float, hi: float, cmap: str) -> np.ndarray:
@@ -50,7 +51,7 @@ def write_episode_recording(
     if not result.history or result.start_mean is None or result.start_uncertainty is None:
         raise ValueError("the episode has no history to record; run it with run_episode(..., keep_history=True)")
     out = Path(path)
-    u_max = float(max(result.start_uncertainty.max(), 1e-6))
+    u_max = uncertainty_scale(result.start_uncertainty)
     with atomic_path(out) as tmp:
         rec = rr.RecordingStream("uram-sim", recording_id=f"{result.scene}-{result.planner}-{result.seed}")
         rec.save(str(tmp))
