@@ -11,7 +11,7 @@ from uram_sim.city import GridSpec
 from uram_sim.recon import Belief, Observation, available_reconstructors, make_reconstructor, register_reconstructor
 from uram_sim.recon.masks import block_geometry_mask, iid_radio_mask, trajectory_radio_mask
 from uram_sim.recon.train import TrainConfig, load_maps, train_bayes_unet
-from uram_sim.recon.unet import BayesianUNet, UNetConfig, gaussian_nll
+from uram_sim.recon.unet import BayesianUNet, SparseFill, UNetConfig, gaussian_nll
 
 GRID = GridSpec(cell_m=8.0, shape=(25, 25), layer_heights_m=(10.0, 30.0))
 
@@ -159,6 +159,28 @@ def test_unet_shapes_mc_dropout_and_learning():
         loss.backward()
         opt.step()
     assert loss.item() < first
+
+
+def test_sparse_fill_spreads_samples_and_reports_confidence():
+    fill = SparseFill(layers=2, sigmas=(1.5, 6.0))
+    radio, mask = torch.zeros(1, 2, 30, 30), torch.zeros(1, 2, 30, 30)
+    radio[0, 0, 10, 10], mask[0, 0, 10, 10] = 0.4, 1.0
+    radio[0, 1, 20, 20], mask[0, 1, 20, 20] = 0.2, 1.0
+    out = fill(radio, mask)
+    assert out.shape == (1, fill.out_channels, 30, 30) == (1, 12, 30, 30)
+    # channels per scale: fills of layers 0, 1, pooled, then their confidences
+    f0, f1, pooled, c0 = out[0, 0], out[0, 1], out[0, 2], out[0, 3]
+    assert f0[10, 10] == pytest.approx(0.4) and f0[12, 9] == pytest.approx(0.4)  # one sample: its value around it
+    assert f1[20, 20] == pytest.approx(0.2)
+    assert pooled[10, 10] == pytest.approx(0.4, abs=1e-3)
+    assert 0.2 < out[0, 8, 15, 15] < 0.4  # the wider scale's pooled fill: between the two layers' samples
+    assert c0[10, 10] > c0[14, 14] > c0[25, 25] >= 0
+    full = fill(torch.full((1, 2, 30, 30), 0.3), torch.ones(1, 2, 30, 30))
+    assert torch.allclose(full[0, :3], torch.tensor(0.3), atol=1e-5)  # fully observed: the value itself
+    assert full[0, 3, 15, 15] == pytest.approx(1.0, abs=1e-3) and full[0, 3, 0, 0] < 0.5  # confidence falls at the edge
+    net = BayesianUNet(UNetConfig(layers=2, width=8, fill_sigmas=(2.0,)))
+    mean, epistemic, _ = net.predict(torch.rand(6, 30, 30), samples=4)
+    assert mean.shape == (2, 30, 30) and (epistemic > 0).any()
 
 
 def test_training_writes_the_agent_and_resumes(tmp_path):

@@ -155,6 +155,17 @@ def _point(text: str) -> tuple[float, float, float]:
     return values  # type: ignore[return-value]
 
 
+def _numbers(text: str) -> tuple[float, ...]:
+    """A comma-separated list of finite numbers, e.g. ``0.005,0.02``."""
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        values = ()
+    if not values or not all(math.isfinite(v) and v >= 0 for v in values):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a list of numbers; write e.g. 0.005,0.02")
+    return values
+
+
 def cmd_fly(args: argparse.Namespace) -> None:
     from uram_sim.sim.flight import DroneSim, TrackerConfig
     from uram_sim.sim.scene import DepthCameraConfig, SceneConfig, compile_scene
@@ -307,7 +318,12 @@ def cmd_train_recon(args: argparse.Namespace) -> None:
         trajectory_mask_prob=args.trajectory_mask_prob,
         augment=not args.no_augment,
         nll_beta=args.nll_beta,
-        unet=UNetConfig(width=args.width),
+        unet=UNetConfig(
+            width=args.width,
+            fill_sigmas=() if args.no_fill else UNetConfig.fill_sigmas,
+            convs_per_stage=args.convs_per_stage,
+        ),
+        threads=args.threads,
         seed=args.seed,
     )
     stats = train_bayes_unet(cfg, resume=not args.restart)
@@ -326,11 +342,21 @@ def cmd_bench_recon(args: argparse.Namespace) -> None:
         write_outputs,
     )
 
+    settings = {
+        name: value
+        for name, value in (
+            ("iid_fractions", args.iid),
+            ("trajectory_km", args.flight_km),
+            ("geometry_visible", args.geometry),
+        )
+        if value is not None
+    }
     cfg = OfflineBenchConfig(
         dataset=args.dataset,
         reconstructors=tuple(args.reconstructors.split(",")),
         max_maps=args.max_maps,
         seed=args.seed,
+        **settings,
     )
     rows = run_offline_benchmark(cfg)
     print(markdown_table(summarize(rows)))
@@ -351,11 +377,17 @@ def cmd_train_gp_dkl(args: argparse.Namespace) -> None:
 
 
 def cmd_train_spectrum_surveying(args: argparse.Namespace) -> None:
+    import torch
+
     from uram_sim.recon.spectrum_surveying import SSConfig, save_spectrum_surveying, train_spectrum_surveying
     from uram_sim.recon.train import load_maps
 
+    torch.set_num_threads(args.threads)
     maps, grid = load_maps(args.dataset)
-    cfg = SSConfig(layers=maps.target.shape[1], loss=args.loss, width=args.width)
+    # the reference schedule's proportions: half joint (α = 0.5), a quarter μ only, a quarter σ only
+    e = args.epochs
+    stages = ((0.5, e // 2), (0.0, e // 4), (1.0, e - e // 2 - e // 4))
+    cfg = SSConfig(layers=maps.target.shape[1], loss=args.loss, width=args.width, stages=stages)
     net, log = train_spectrum_surveying(maps, grid, cfg, seed=args.seed, progress=True)
     out = Path(args.out_dir) / "model.pt"
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -547,6 +579,9 @@ def build_parser() -> argparse.ArgumentParser:
     brec.add_argument("--dataset", default="uram-150")
     brec.add_argument("--reconstructors", default="bayes_unet,gp,idw", help="comma-separated registered names")
     brec.add_argument("--max-maps", type=int, help="use at most this many test fields")
+    brec.add_argument("--iid", type=_numbers, help="i.i.d. sampling shares (default 0.005,0.01,0.02,0.05)")
+    brec.add_argument("--flight-km", type=_numbers, help="flight-mask lengths [km] (default 1,2,4)")
+    brec.add_argument("--geometry", type=_numbers, help="visible shares of the height map (default 0,0.5,1)")
     brec.add_argument("--seed", type=int, default=0)
     brec.add_argument("--out-dir", default="bench-recon")
     brec.set_defaults(func=cmd_bench_recon)
@@ -585,13 +620,18 @@ def build_parser() -> argparse.ArgumentParser:
     trec = train.add_parser("recon", help="train the Bayesian UNet (paper Algorithm 1); resumes")
     trec.add_argument("--dataset", default="uram-150")
     trec.add_argument("--out-dir", default="agents/bayes_unet")
-    trec.add_argument("--epochs", type=int, default=60)
+    trec.add_argument("--epochs", type=int, default=150)
     trec.add_argument("--batch-size", type=int, default=64)
     trec.add_argument("--lr", type=float, default=1e-3)
     trec.add_argument("--width", type=int, default=16, help="channels of the first UNet stage")
     trec.add_argument("--trajectory-mask-prob", type=float, default=0.5, help="share of flight-shaped radio masks")
     trec.add_argument("--nll-beta", type=float, default=0.5, help="β of the β-NLL (0: the paper's plain NLL)")
     trec.add_argument("--no-augment", action="store_true", help="no random rotations / mirrors of the maps")
+    trec.add_argument(
+        "--no-fill", action="store_true", help="no normalised-convolution front end (the paper's plain inputs)"
+    )
+    trec.add_argument("--convs-per-stage", type=int, default=2, help="3 × 3 convolutions per UNet stage (the paper: 1)")
+    trec.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     trec.add_argument("--seed", type=int, default=0)
     trec.add_argument("--restart", action="store_true", help="ignore an existing checkpoint")
     trec.set_defaults(func=cmd_train_recon)
@@ -608,6 +648,8 @@ def build_parser() -> argparse.ArgumentParser:
     tss.add_argument("--out-dir", default="agents/spectrum_surveying")
     tss.add_argument("--loss", choices=("reference", "nll"), default="reference")
     tss.add_argument("--width", type=int, default=24)
+    tss.add_argument("--epochs", type=int, default=40, help="in the reference proportions: ½ joint, ¼ μ, ¼ σ")
+    tss.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     tss.add_argument("--seed", type=int, default=0)
     tss.set_defaults(func=cmd_train_spectrum_surveying)
 

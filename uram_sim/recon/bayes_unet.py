@@ -24,7 +24,10 @@ def load_model(path: str | Path) -> tuple[BayesianUNet, dict]:
         )
     record = torch.load(p, weights_only=False, map_location="cpu")
     cfg = record["unet"]
-    model = BayesianUNet(UNetConfig(**{**cfg, "multipliers": tuple(cfg["multipliers"])}))
+    # models saved before these options existed: plain inputs, one conv per stage
+    doc = {"fill_sigmas": (), "convs_per_stage": 1, **cfg}
+    doc |= {"multipliers": tuple(doc["multipliers"]), "fill_sigmas": tuple(doc["fill_sigmas"])}
+    model = BayesianUNet(UNetConfig(**doc))
     model.load_state_dict(record["state_dict"])
     model.to(memory_format=torch.channels_last)
     model.eval()

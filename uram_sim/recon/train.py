@@ -36,6 +36,10 @@ from uram_sim.recon.masks import block_geometry_mask, iid_radio_mask, trajectory
 from uram_sim.recon.storage import save_torch
 from uram_sim.recon.unet import BayesianUNet, UNetConfig, gaussian_nll
 
+# validation and η use the offline benchmark's headline settings (``../shared/BENCHMARK.md``)
+VALIDATION_KEEP = 0.02
+VALIDATION_FLIGHT_KM = 1.0
+
 
 @dataclass(frozen=True)
 class TrainConfig:
@@ -67,7 +71,7 @@ class TrainConfig:
 
     dataset: str = "uram-150"
     out_dir: str = "agents/bayes_unet"
-    epochs: int = 60
+    epochs: int = 150
     batch_size: int = 64
     learning_rate: float = 1e-3
     mask_ratio: tuple[float, float] = (0.8, 0.98)
@@ -134,9 +138,11 @@ def make_inputs(
     grid: Any,
     rng: np.random.Generator,
     augment: bool = False,
+    flight_km: float | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """A minibatch: network inputs, targets and valid masks for the maps ``idx`` (each under a
-    random symmetry of the square when ``augment``)."""
+    random symmetry of the square when ``augment``). With ``flight_km``, flight-shaped masks
+    are flights of that length (as in the offline benchmark) instead of the training draw."""
     n_layers = maps.target.shape[1]
     xs, targets, valids = [], [], []
     for i in idx:
@@ -144,12 +150,14 @@ def make_inputs(
         if augment:
             k, flip = int(rng.integers(4)), bool(rng.integers(2))
             target, valid, height = (_symmetry(a, k, flip) for a in (target, valid, height))
-        if rng.random() < cfg.trajectory_mask_prob:
+        if rng.random() >= cfg.trajectory_mask_prob:
+            radio_mask = iid_radio_mask(valid, keep, rng)
+        elif flight_km is not None:
+            radio_mask = trajectory_radio_mask(valid, grid, 1.0, rng, max_length_m=1000.0 * flight_km)
+        else:
             lo = min(cfg.trajectory_keep_min, keep)
             share = math.exp(rng.uniform(math.log(lo), math.log(keep)))
             radio_mask = trajectory_radio_mask(valid, grid, share, rng)
-        else:
-            radio_mask = iid_radio_mask(valid, keep, rng)
         noisy = target + rng.normal(0, cfg.input_noise_db / CLIP_DB, size=radio_mask.shape)
         radio = np.where(radio_mask, np.clip(noisy, 0, 1), 0.0)
         geo = block_geometry_mask(grid.shape, cfg.geometry_patch, rng.uniform(*cfg.geometry_keep), rng)
@@ -179,13 +187,14 @@ def _subset(maps: MapSet, keep: np.ndarray) -> MapSet:
 
 @torch.no_grad()
 def calibrate_eta(
-    model: BayesianUNet, maps: MapSet, cfg: TrainConfig, grid: Any, keep: float = 0.02, seed: int = 1
+    model: BayesianUNet, maps: MapSet, cfg: TrainConfig, grid: Any, keep: float = VALIDATION_KEEP, seed: int = 1
 ) -> tuple[float, dict[str, float]]:
-    """η minimising the Gaussian NLL of validation errors under U = epistemic + η·aleatoric."""
+    """η minimising the Gaussian NLL of validation errors under U = epistemic + η·aleatoric
+    (the validation settings: half the maps at ``keep`` i.i.d., half through a 1 km flight)."""
     rng = np.random.default_rng(seed)
     errs, epi, ale = [], [], []
     for i in range(len(maps.target)):
-        x, target, valid = make_inputs(maps, np.array([i]), keep, cfg, grid, rng)
+        x, target, valid = make_inputs(maps, np.array([i]), keep, cfg, grid, rng, flight_km=VALIDATION_FLIGHT_KM)
         mean, e, a = model.predict(x[0], cfg.eval_samples)
         v = valid[0].bool()
         errs.append(((mean - target[0]) ** 2)[v].numpy())
@@ -264,7 +273,7 @@ def train_bayes_unet(cfg: TrainConfig, resume: bool = True, progress: bool = Tru
             "seconds": round(time.perf_counter() - t_start, 1),
         }
         if len(val.target):
-            row |= _validate(model, val, cfg, grid, keep)
+            row |= _validate(model, val, cfg, grid)
         rows.append(row)
         atomic_write_csv(log_path, rows)
         save_torch(
@@ -289,11 +298,13 @@ def train_bayes_unet(cfg: TrainConfig, resume: bool = True, progress: bool = Tru
 
 
 @torch.no_grad()
-def _validate(model: BayesianUNet, val: MapSet, cfg: TrainConfig, grid: Any, keep: float) -> dict[str, float]:
+def _validate(model: BayesianUNet, val: MapSet, cfg: TrainConfig, grid: Any) -> dict[str, float]:
+    """The offline benchmark's headline settings, whatever the curriculum's rate: half the
+    maps at 2 % i.i.d., half through a 1 km flight (the same masks every epoch)."""
     model.eval()
-    rng = np.random.default_rng(12345)  # the same masks every epoch
+    rng = np.random.default_rng(12345)
     idx = np.arange(len(val.target))
-    x, target, valid = make_inputs(val, idx, keep, cfg, grid, rng)
+    x, target, valid = make_inputs(val, idx, VALIDATION_KEEP, cfg, grid, rng, flight_km=VALIDATION_FLIGHT_KM)
     mean, logvar = model(x)
     err = ((mean - target) ** 2 * valid).sum() / valid.sum()
     return {"val_nll": float(gaussian_nll(mean, logvar, target, valid)), "val_rmse": float(err.sqrt())}

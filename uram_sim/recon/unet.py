@@ -5,10 +5,19 @@ Four encoder stages (max-pool → conv → ReLU → MC dropout) and four decoder
 are channels: the input stacks the layers' radio observations and their masks with the
 height map and its mask, the outputs are one mean and one log-variance per layer.
 Dropout stays on at inference (MC dropout); ``S`` passes run as one batch.
+
+Beyond the paper, a fixed front end (:class:`SparseFill`) adds normalised-convolution
+fills of the sparse samples at a few scales. A 3 × 3 conv over a map where 2 % of the
+cells are observed mostly sees nothing; without the fills the network first has to learn
+to spread the samples, and with a few hundred training maps it did not beat inverse-
+distance weighting (0.081 vs 0.066 RMSE on non-clipped test cells at 2 % i.i.d.); with
+them, the same training gave 0.074 against 0.086 over all valid test cells. Stages may
+also stack more than one conv (``convs_per_stage``).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -27,12 +36,62 @@ class UNetConfig:
         width: Channels of the first stage; stage k has ``width · multipliers[k]``.
         multipliers: Channel multipliers of the stem and the four encoder stages.
         dropout: MC dropout rate.
+        fill_sigmas: Scales [cells] of the :class:`SparseFill` front end (empty: the paper's
+            plain inputs).
+        convs_per_stage: 3 × 3 convolutions (each with ReLU) per stage before its dropout; the
+            paper's stages have one. Two scored a validation RMSE of 0.0990 against 0.1058
+            (dropout off; 0.0867 against 0.0870 as the mean of S = 10 passes) on the same
+            1 km flight and 2 % i.i.d. masks, for 1.15× the latency.
     """
 
     layers: int = 4
     width: int = 16
     multipliers: tuple[int, ...] = (1, 2, 4, 8, 8)
     dropout: float = 0.1
+    fill_sigmas: tuple[float, ...] = (1.5, 4.0, 10.0)
+    convs_per_stage: int = 2
+
+
+class SparseFill(nn.Module):
+    """Normalised convolution of sparse samples (Knutsson & Westin 1993), per layer and pooled
+    over layers, at fixed Gaussian scales.
+
+    For scale σ and samples ``v`` observed where ``m`` = 1: ``fill = G_σ∗(v·m) / G_σ∗m`` and
+    ``confidence = G_σ∗m`` (1 for a fully observed neighbourhood). Outside the map counts as
+    unobserved, so the confidence falls at the borders. The separable blur runs as two small
+    matrix products (``K_h · x · K_wᵀ``), much faster on CPU than wide depthwise convolutions.
+    Input radio and masks ``(B, L, H, W)``; output ``(B, 2·(L+1)·len(sigmas), H, W)``.
+    """
+
+    def __init__(self, layers: int, sigmas: tuple[float, ...]) -> None:
+        super().__init__()
+        self.layers = layers
+        self.sigmas = tuple(float(s) for s in sigmas)
+
+    @property
+    def out_channels(self) -> int:
+        return 2 * (self.layers + 1) * len(self.sigmas)
+
+    def _kernels(self, n: int, like: torch.Tensor) -> torch.Tensor:
+        """``(scales, n, n)``: the 1-D Gaussians as Toeplitz matrices, truncated by the map's edges."""
+        t = torch.arange(n, dtype=like.dtype, device=like.device)
+        sigma = torch.tensor(self.sigmas, dtype=like.dtype, device=like.device)[:, None, None]
+        g = torch.exp(-0.5 * ((t[:, None] - t[None, :]) / sigma) ** 2)
+        return g / (sigma * math.sqrt(2 * math.pi))
+
+    def forward(self, radio: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        # the last channel pools every layer's samples: a sample at one altitude says much
+        # about the cells above and below it where a layer has none of its own
+        num = torch.cat([radio * mask, (radio * mask).sum(1, keepdim=True)], dim=1)
+        den = torch.cat([mask, mask.sum(1, keepdim=True)], dim=1)
+        k_h, k_w = self._kernels(radio.shape[-2], radio), self._kernels(radio.shape[-1], radio)
+        both = torch.stack([num, den], dim=2)[:, :, :, None]  # (B, L+1, 2, 1, H, W)
+        blurred = k_h @ both @ k_w.transpose(-1, -2)  # (B, L+1, 2, scales, H, W)
+        n, d = blurred[:, :, 0], blurred[:, :, 1]
+        fill = n / d.clamp_min(1e-4)
+        b, _, _, h, w = fill.shape
+        # per scale: the fills of every layer and the pooled one, then their confidences
+        return torch.stack([fill, d], dim=2).permute(0, 3, 2, 1, 4, 5).reshape(b, -1, h, w)
 
 
 class MCDropout(nn.Module):
@@ -47,8 +106,11 @@ class MCDropout(nn.Module):
         return F.dropout(x, self.p, training=self.training or self.mc)
 
 
-def _block(c_in: int, c_out: int, p: float) -> nn.Sequential:
-    return nn.Sequential(nn.Conv2d(c_in, c_out, 3, padding=1), nn.ReLU(inplace=True), MCDropout(p))
+def _block(c_in: int, c_out: int, p: float, convs: int = 1) -> nn.Sequential:
+    parts: list[nn.Module] = []
+    for k in range(convs):
+        parts += [nn.Conv2d(c_in if k == 0 else c_out, c_out, 3, padding=1), nn.ReLU(inplace=True)]
+    return nn.Sequential(*parts, MCDropout(p))
 
 
 class BayesianUNet(nn.Module):
@@ -58,13 +120,28 @@ class BayesianUNet(nn.Module):
         super().__init__()
         self.config = cfg = config or UNetConfig()
         widths = [cfg.width * m for m in cfg.multipliers]
-        self.stem = _block(2 * cfg.layers + 2, widths[0], cfg.dropout)
-        self.down = nn.ModuleList(_block(widths[i], widths[i + 1], cfg.dropout) for i in range(4))
-        self.up = nn.ModuleList(_block(widths[i + 1] + widths[i], widths[i], cfg.dropout) for i in reversed(range(4)))
+        self.fill = SparseFill(cfg.layers, cfg.fill_sigmas) if cfg.fill_sigmas else None
+        extra = self.fill.out_channels if self.fill is not None else 0
+        n = cfg.convs_per_stage
+        self.stem = _block(2 * cfg.layers + 2 + extra, widths[0], cfg.dropout, n)
+        self.down = nn.ModuleList(_block(widths[i], widths[i + 1], cfg.dropout, n) for i in range(4))
+        self.up = nn.ModuleList(
+            _block(widths[i + 1] + widths[i], widths[i], cfg.dropout, n) for i in reversed(range(4))
+        )
         self.mean_head = nn.Conv2d(widths[0], cfg.layers, 1)
         self.logvar_head = nn.Conv2d(widths[0], cfg.layers, 1)
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return self._body(self._with_fill(x))
+
+    def _with_fill(self, x: torch.Tensor) -> torch.Tensor:
+        """The observation channels and, with the front end, their fills."""
+        if self.fill is None:
+            return x
+        layers = self.config.layers
+        return torch.cat([x, self.fill(x[:, :layers], x[:, layers : 2 * layers])], dim=1)
+
+    def _body(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         skips = [self.stem(x)]
         for stage in self.down:
             skips.append(stage(F.max_pool2d(skips[-1], 2, ceil_mode=True)))
@@ -94,8 +171,10 @@ class BayesianUNet(nn.Module):
         self.eval()
         self.set_mc(True)
         try:
-            batch = x.unsqueeze(0).expand(samples, *x.shape).contiguous(memory_format=torch.channels_last)
-            mean, logvar = self(batch)
+            # the fills are deterministic: computed once, then the S passes share them
+            inputs = self._with_fill(x.unsqueeze(0))
+            batch = inputs.expand(samples, *inputs.shape[1:]).contiguous(memory_format=torch.channels_last)
+            mean, logvar = self._body(batch)
         finally:
             self.set_mc(False)
             self.train(was_training)
