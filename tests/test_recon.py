@@ -208,8 +208,13 @@ def test_training_writes_the_agent_and_resumes(tmp_path):
 
 
 def test_offline_benchmark_writes_its_tables(tmp_path, capsys):
-    from uram_sim.bench.recon_offline import belief_metrics
+    from uram_sim.bench.recon_offline import belief_metrics, benchmark_fields
     from uram_sim.cli import main
+
+    assert benchmark_fields(5, None) == benchmark_fields(5, 9) == [0, 1, 2, 3, 4]
+    assert benchmark_fields(100, 4) == [0, 33, 66, 99]  # spread over the scenes, not the first ones
+    with pytest.raises(ValueError, match="max_maps=0"):
+        benchmark_fields(10, 0)
 
     truth = np.random.default_rng(0).random((2, 5, 5))
     valid = np.ones((2, 5, 5), bool)
@@ -255,6 +260,18 @@ def test_gp_dkl_pretrains_and_conditions_on_samples(tmp_path, fixture_maps):
     err = np.sqrt(np.mean((belief.mean - target)[valid] ** 2))
     assert err < np.sqrt(np.mean((target[valid] - target[valid].mean()) ** 2))
     assert belief.epistemic_var[obs.radio_observed].mean() < belief.epistemic_var[~obs.radio_observed & valid].mean()
+    # the per-episode refit raises the samples' marginal likelihood above the pretrained kernel's
+    from uram_sim.recon.gp_dkl import _inputs, gp_log_marginal
+
+    heights = torch.tensor(GRID.layer_heights_m, dtype=torch.float32)
+    with torch.no_grad():
+        phi = rec.model.features(obs.height_m, obs.height_observed)
+        idx = [torch.from_numpy(a) for a in np.nonzero(obs.radio_observed)]
+        x = _inputs(phi, *idx, heights, GRID.cell_m, GRID.shape).double()
+        y = torch.from_numpy(obs.radio[obs.radio_observed]).double()
+        refit = gp_log_marginal(rec._episode_kernel(x, y), x, y)
+        pretrained = gp_log_marginal(rec.model.kernel.double(), x, y)
+    assert refit > pretrained
 
 
 @pytest.mark.parametrize("loss", ["reference", "nll"])

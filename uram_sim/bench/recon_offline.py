@@ -46,7 +46,8 @@ class OfflineBenchConfig:
         trajectory_km: Lengths of the flight-shaped masks [km].
         geometry_visible: Shares of the height map visible.
         noise_db: Scanner noise on observed values [dB].
-        max_maps: Use at most this many test fields (``None``: all).
+        max_maps: Use at most this many test fields, spread evenly over the field list so
+            every test scene is represented (``None``: all).
         seed: Seed of the masks.
     """
 
@@ -93,14 +94,24 @@ def _settings(cfg: OfflineBenchConfig) -> list[tuple[str, float, float]]:
     return out
 
 
+def benchmark_fields(total: int, limit: int | None) -> list[int]:
+    """Indices of the fields to use: all, or ``limit`` of them evenly spaced (the list is in
+    scene order, so the first ``limit`` would cover one or two scenes only)."""
+    if limit is None or limit >= total:
+        return list(range(total))
+    if limit < 1:
+        raise ValueError(f"max_maps={limit}: use at least 1 field, or None for all")
+    return sorted({int(round(k)) for k in np.linspace(0, total - 1, limit)})
+
+
 def run_offline_benchmark(cfg: OfflineBenchConfig, progress: Callable[[str], None] = print) -> list[dict[str, Any]]:
     """One row per (field, setting, reconstructor)."""
     maps, grid = load_maps(cfg.dataset, splits=("rl", "eval"))
-    n = len(maps.target) if cfg.max_maps is None else min(cfg.max_maps, len(maps.target))
+    picked = benchmark_fields(len(maps.target), cfg.max_maps)
     recs = {name: make_reconstructor(name) for name in cfg.reconstructors}
     rows = []
     rng = np.random.default_rng(cfg.seed)
-    for i in range(n):
+    for done, i in enumerate(picked, start=1):
         truth, valid, height = maps.target[i], maps.valid[i], maps.height[i]
         for kind, amount, geo_share in _settings(cfg):
             if kind == "iid":
@@ -138,7 +149,7 @@ def run_offline_benchmark(cfg: OfflineBenchConfig, progress: Callable[[str], Non
                         **m,
                     }
                 )
-        progress(f"offline benchmark: field {i + 1}/{n}")
+        progress(f"offline benchmark: field {done}/{len(picked)}")
     return rows
 
 

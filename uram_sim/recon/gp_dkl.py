@@ -12,6 +12,7 @@ the GP; the hyperparameters stay as pretrained.
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -123,21 +124,33 @@ class GPDKL(nn.Module):
         self, train_x: torch.Tensor, train_y: torch.Tensor, test_x: torch.Tensor, mean: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Exact GP posterior mean and latent variance at ``test_x``."""
-        k_tt = self.kernel(train_x, train_x) + self.kernel.noise * torch.eye(len(train_x), dtype=train_x.dtype)
-        chol = torch.linalg.cholesky(k_tt)
-        k_ts = self.kernel(train_x, test_x)
-        alpha = torch.cholesky_solve((train_y - mean)[:, None], chol)
-        v = torch.linalg.solve_triangular(chol, k_ts, upper=False)
-        post_mean = mean + (k_ts.T @ alpha)[:, 0]
-        post_var = (self.kernel.log_outputscale.exp() - (v * v).sum(0)).clamp_min(1e-8)
-        return post_mean, post_var
+        return gp_posterior(self.kernel, train_x, train_y, test_x, mean)
 
     def log_marginal(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-        k = self.kernel(x, x) + self.kernel.noise * torch.eye(len(x), dtype=x.dtype)
-        chol = torch.linalg.cholesky(k)
-        r = (y - y.mean())[:, None]
-        alpha = torch.cholesky_solve(r, chol)
-        return -0.5 * (r * alpha).sum() - torch.log(torch.diagonal(chol)).sum() - 0.5 * len(x) * math.log(2 * math.pi)
+        return gp_log_marginal(self.kernel, x, y)
+
+
+def gp_posterior(
+    kernel: DeepKernel, train_x: torch.Tensor, train_y: torch.Tensor, test_x: torch.Tensor, mean: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Exact GP posterior mean and latent variance at ``test_x`` under ``kernel``."""
+    k_tt = kernel(train_x, train_x) + kernel.noise * torch.eye(len(train_x), dtype=train_x.dtype)
+    chol = torch.linalg.cholesky(k_tt)
+    k_ts = kernel(train_x, test_x)
+    alpha = torch.cholesky_solve((train_y - mean)[:, None], chol)
+    v = torch.linalg.solve_triangular(chol, k_ts, upper=False)
+    post_mean = mean + (k_ts.T @ alpha)[:, 0]
+    post_var = (kernel.log_outputscale.exp() - (v * v).sum(0)).clamp_min(1e-8)
+    return post_mean, post_var
+
+
+def gp_log_marginal(kernel: DeepKernel, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """log p(y | x) of the zero-mean GP on the centred ``y`` under ``kernel``."""
+    k = kernel(x, x) + kernel.noise * torch.eye(len(x), dtype=x.dtype)
+    chol = torch.linalg.cholesky(k)
+    r = (y - y.mean())[:, None]
+    alpha = torch.cholesky_solve(r, chol)
+    return -0.5 * (r * alpha).sum() - torch.log(torch.diagonal(chol)).sum() - 0.5 * len(x) * math.log(2 * math.pi)
 
 
 def pretrain_gp_dkl(maps: Any, grid: Any, config: DKLConfig | None = None, progress: bool = False) -> GPDKL:
@@ -175,14 +188,27 @@ def save_gp_dkl(model: GPDKL, path: str | Path, stats: dict[str, Any] | None = N
 class GPDKLReconstructor:
     """GP-DKL conditioned on the episode's observed cells.
 
+    The pretrained kernel is the starting point; its length scales, signal and noise
+    variance are then refitted to the episode's samples by marginal likelihood (``fit_steps``
+    Adam steps, the feature CNN fixed), as the plain GP fits its own, so the deep kernel
+    adds what the buildings tell without losing the per-episode fit.
+
     Args:
         model_path: A ``model.pt`` written by :func:`save_gp_dkl`.
         max_points: Observed cells beyond this are subsampled.
+        fit_steps: Per-episode refitting steps of the kernel hyperparameters (0: as pretrained).
+        learning_rate: Adam step size of the refit.
     """
 
     name = "gp_dkl"
 
-    def __init__(self, model_path: str | Path = DEFAULT_MODEL, max_points: int = 3000) -> None:
+    def __init__(
+        self,
+        model_path: str | Path = DEFAULT_MODEL,
+        max_points: int = 3000,
+        fit_steps: int = 40,
+        learning_rate: float = 0.05,
+    ) -> None:
         p = Path(model_path)
         if not p.is_file():
             raise FileNotFoundError(f"{p}: no pretrained GP-DKL; pretrain it with `uram-sim train gp-dkl`")
@@ -191,6 +217,21 @@ class GPDKLReconstructor:
         self.model.load_state_dict(record["state_dict"])
         self.model.eval()
         self.max_points = max_points
+        self.fit_steps = fit_steps
+        self.learning_rate = learning_rate
+
+    def _episode_kernel(self, train_x: torch.Tensor, y: torch.Tensor) -> DeepKernel:
+        kernel = copy.deepcopy(self.model.kernel).double()
+        if self.fit_steps <= 0:
+            return kernel
+        opt = torch.optim.Adam(kernel.parameters(), lr=self.learning_rate)
+        with torch.enable_grad():
+            for _ in range(self.fit_steps):
+                loss = -gp_log_marginal(kernel, train_x, y) / len(y)
+                opt.zero_grad()
+                loss.backward()
+                opt.step()
+        return kernel
 
     @torch.no_grad()
     def reconstruct(self, observation: Observation) -> Belief:
@@ -210,8 +251,10 @@ class GPDKLReconstructor:
         train_x = _inputs(phi, *(torch.from_numpy(a) for a in (layer, row, col)), heights, g.cell_m, g.shape)
         all_l, all_r, all_c = (torch.from_numpy(a.ravel()) for a in np.indices(shape))
         test_x = _inputs(phi, all_l, all_r, all_c, heights, g.cell_m, g.shape)
-        mean, var = self.model.posterior(train_x.double(), y.double(), test_x.double(), y.double().mean())
-        noise = float(self.model.kernel.noise)
+        train_x, y = train_x.double(), y.double()
+        kernel = self._episode_kernel(train_x, y)
+        mean, var = gp_posterior(kernel, train_x, y, test_x.double(), y.mean())
+        noise = float(kernel.noise)
         return Belief(
             mean.numpy().reshape(shape).astype(np.float32),
             var.numpy().reshape(shape).astype(np.float32),
