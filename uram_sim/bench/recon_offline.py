@@ -101,7 +101,7 @@ def benchmark_fields(total: int, limit: int | None) -> list[int]:
         return list(range(total))
     if limit < 1:
         raise ValueError(f"max_maps={limit}: use at least 1 field, or None for all")
-    return sorted({int(round(k)) for k in np.linspace(0, total - 1, limit)})
+    return sorted(set(np.rint(np.linspace(0, total - 1, limit)).astype(int).tolist()))
 
 
 def run_offline_benchmark(cfg: OfflineBenchConfig, progress: Callable[[str], None] = print) -> list[dict[str, Any]]:
