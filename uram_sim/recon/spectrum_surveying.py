@@ -44,6 +44,9 @@ class SSConfig:
         stages: ``(α, epochs)`` per training stage for the reference loss.
         learning_rate: Adam step size.
         batch_size: Maps per minibatch.
+        max_grad_norm: Gradients are clipped to this norm. Without it a run on uram-150
+            diverged at the start of the μ-only stage (loss 0.05 → 1162, and a collapsed
+            network after it): a fresh Adam state's first steps are full-size.
     """
 
     layers: int = 4
@@ -53,6 +56,7 @@ class SSConfig:
     stages: tuple[tuple[float, int], ...] = ((0.5, 20), (0.0, 10), (1.0, 10))
     learning_rate: float = 1e-3
     batch_size: int = 64
+    max_grad_norm: float = 1.0
 
 
 def _branch(c_in: int, w: int) -> tuple[nn.ModuleDict, list, list]:
@@ -203,6 +207,7 @@ def train_spectrum_surveying(
                     loss = gaussian_nll(mean, 2 * torch.log(std), target, valid)
                 opt.zero_grad()
                 loss.backward()
+                torch.nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)
                 opt.step()
                 losses.append(loss.item())
             epoch += 1
