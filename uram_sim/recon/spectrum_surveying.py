@@ -135,7 +135,10 @@ class SpectrumSurveyingNet(nn.Module):
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         mean = self.mean_out(self._run(self.mean_branch, x))
-        std = torch.exp(self.std_out(self._run(self.std_branch, torch.cat([x, mean], dim=1))).clamp(-8, 2))
+        raw = self.std_out(self._run(self.std_branch, torch.cat([x, mean], dim=1)))
+        # σ = exp(·) as in the reference, with a floor added rather than clamped: a clamp has
+        # zero gradient below it, and a run on uram-150 left every σ stuck at e^−8
+        std = torch.exp(raw.clamp(max=2.0)) + 1e-4
         return mean, std
 
 
