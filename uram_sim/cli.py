@@ -144,25 +144,27 @@ def cmd_mesh(args: argparse.Namespace) -> None:
     print(f"wrote {len(paths)} file(s): {paths[0] if len(paths) == 1 else args.out}")
 
 
-def _point(text: str) -> tuple[float, float, float]:
-    parts = text.split(",")
+def _floats(text: str) -> tuple[float, ...]:
+    """Comma-separated finite numbers; ``()`` when ``text`` is not such a list."""
     try:
-        values = tuple(float(v) for v in parts)
+        values = tuple(float(v) for v in text.split(","))
     except ValueError:
-        values = ()
-    if len(values) != 3 or not all(math.isfinite(v) for v in values):
+        return ()
+    return values if all(math.isfinite(v) for v in values) else ()
+
+
+def _point(text: str) -> tuple[float, float, float]:
+    values = _floats(text)
+    if len(values) != 3:
         raise UsageError(f"{text!r} is not a point; write x,y,z in metres, e.g. 20,30,25")
     return values  # type: ignore[return-value]
 
 
 def _numbers(text: str) -> tuple[float, ...]:
-    """A comma-separated list of finite numbers, e.g. ``0.005,0.02``."""
-    try:
-        values = tuple(float(v) for v in text.split(","))
-    except ValueError:
-        values = ()
-    if not values or not all(math.isfinite(v) and v >= 0 for v in values):
-        raise argparse.ArgumentTypeError(f"{text!r} is not a list of numbers; write e.g. 0.005,0.02")
+    """An argparse type: a comma-separated list of non-negative numbers, e.g. ``0.005,0.02``."""
+    values = _floats(text)
+    if not values or min(values) < 0:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a list of non-negative numbers; write e.g. 0.005,0.02")
     return values
 
 
@@ -473,7 +475,7 @@ def cmd_bench_closed_loop(args: argparse.Namespace) -> None:
         dataset=args.dataset,
         reconstructors=tuple(args.reconstructors.split(",")),
         planners=tuple(args.planners.split(",")),
-        budgets_km=tuple(float(b) for b in args.budgets_km.split(",")),
+        budgets_km=args.budgets_km,
         scenes=args.scenes,
         tx_per_scene=args.tx_per_scene,
         env=RadioMappingConfig(dataset=args.dataset, split="eval", flight_mode=args.flight_mode),
@@ -696,7 +698,7 @@ def build_parser() -> argparse.ArgumentParser:
     bcl.add_argument("--dataset", default="uram-150")
     bcl.add_argument("--reconstructors", default="bayes_unet,spectrum_surveying,gp_dkl")
     bcl.add_argument("--planners", default="ppo,cmaes,mcts,random,greedy", help="the first is the paired reference")
-    bcl.add_argument("--budgets-km", default="1,2,4")
+    bcl.add_argument("--budgets-km", type=_numbers, default=(1.0, 2.0, 4.0), help="travel budgets [km]")
     bcl.add_argument("--scenes", type=int, help="use the first N evaluation scenes (default: all)")
     bcl.add_argument("--tx-per-scene", type=int, help="episodes per scene (default: all)")
     bcl.add_argument("--flight-mode", choices=("mujoco", "kinematic"), default="mujoco")

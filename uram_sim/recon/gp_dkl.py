@@ -6,8 +6,9 @@ height map (and its mask) sampled at the cell, so two cells are alike when their
 surroundings are; the raw coordinates keep the smooth distance decay. Pretraining
 maximises the GP marginal likelihood of random subsets of cells of training maps (the
 feature extractor, the kernel and the noise are shared across maps; the constant mean
-is each map's sample mean). At inference only the episode's observed cells condition
-the GP; the hyperparameters stay as pretrained.
+is each map's sample mean). At inference the kernel's length scales, signal and noise
+start from the pretrained values and are refitted to the episode's samples (φ fixed),
+then the episode's observed cells condition the GP.
 """
 
 from __future__ import annotations
@@ -108,7 +109,7 @@ def _inputs(
 
 
 class GPDKL(nn.Module):
-    """Feature CNN + deep kernel; conditions an exact GP on observed cells."""
+    """Feature CNN + deep kernel (the GP itself: :func:`gp_posterior`, :func:`gp_log_marginal`)."""
 
     def __init__(self, config: DKLConfig | None = None) -> None:
         super().__init__()
@@ -119,15 +120,6 @@ class GPDKL(nn.Module):
     def features(self, height_m: np.ndarray, height_observed: np.ndarray) -> torch.Tensor:
         x = torch.from_numpy(np.stack([height_m / HEIGHT_SCALE_M, height_observed.astype(np.float32)])[None]).float()
         return self.cnn(x)[0]
-
-    def posterior(
-        self, train_x: torch.Tensor, train_y: torch.Tensor, test_x: torch.Tensor, mean: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Exact GP posterior mean and latent variance at ``test_x``."""
-        return gp_posterior(self.kernel, train_x, train_y, test_x, mean)
-
-    def log_marginal(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-        return gp_log_marginal(self.kernel, x, y)
 
 
 def gp_posterior(
@@ -171,7 +163,7 @@ def pretrain_gp_dkl(maps: Any, grid: Any, config: DKLConfig | None = None, progr
         lt, rt, ct = (torch.from_numpy(a[pick]) for a in (layer, row, col))
         x = _inputs(phi, lt, rt, ct, heights, grid.cell_m, grid.shape)
         y = torch.from_numpy(maps.target[i][layer[pick], row[pick], col[pick]]).float()
-        loss = -model.log_marginal(x, y) / len(y)
+        loss = -gp_log_marginal(model.kernel, x, y) / len(y)
         opt.zero_grad()
         loss.backward()
         opt.step()
