@@ -11,7 +11,7 @@ from uram_sim.city import GridSpec
 from uram_sim.recon import Belief, Observation, available_reconstructors, make_reconstructor, register_reconstructor
 from uram_sim.recon.masks import block_geometry_mask, iid_radio_mask, trajectory_radio_mask
 from uram_sim.recon.train import TrainConfig, load_maps, train_bayes_unet
-from uram_sim.recon.unet import BayesianUNet, SparseFill, UNetConfig, gaussian_nll
+from uram_sim.recon.unet import BayesianUNet, SparseFill, UNetConfig, _dropout, gaussian_nll
 
 GRID = GridSpec(cell_m=8.0, shape=(25, 25), layer_heights_m=(10.0, 30.0))
 
@@ -159,6 +159,21 @@ def test_unet_shapes_mc_dropout_and_learning():
         loss.backward()
         opt.step()
     assert loss.item() < first
+
+
+@pytest.mark.parametrize("layout", [torch.contiguous_format, torch.channels_last])
+def test_fast_dropout_drops_its_rate_independently_and_keeps_the_expectation(layout):
+    torch.manual_seed(0)
+    x = torch.ones(8, 16, 25, 25).contiguous(memory_format=layout)
+    y = _dropout(x, 0.1)
+    dropped = (y == 0).float()
+    assert abs(dropped.mean().item() - 0.1) < 0.005
+    assert abs(y.mean().item() - 1.0) < 0.01
+    assert torch.allclose(y[y != 0], torch.full_like(y[y != 0], 1 / 0.9))
+    # neighbours in memory (channels-last: adjacent channels) are not dropped together
+    pairs = dropped.flatten(1)[:, :-1] * dropped.flatten(1)[:, 1:]
+    assert abs(pairs.mean().item() - 0.01) < 0.003
+    assert not torch.equal(y, _dropout(x, 0.1))
 
 
 def test_sparse_fill_spreads_samples_and_reports_confidence():

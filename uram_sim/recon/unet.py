@@ -33,7 +33,9 @@ class UNetConfig:
 
     Attributes:
         layers: Altitude layers (input has ``2·layers + 2`` channels, output ``layers`` each head).
-        width: Channels of the first stage; stage k has ``width · multipliers[k]``.
+        width: Channels of the first stage; stage k has ``width · multipliers[k]``. 12 rather
+            than 16 brings an S = 10 prediction from about 35 ms to about 20 ms on this
+            2-core machine (both with two convs per stage).
         multipliers: Channel multipliers of the stem and the four encoder stages.
         dropout: MC dropout rate.
         fill_sigmas: Scales [cells] of the :class:`SparseFill` front end (empty: the paper's
@@ -45,7 +47,7 @@ class UNetConfig:
     """
 
     layers: int = 4
-    width: int = 16
+    width: int = 12
     multipliers: tuple[int, ...] = (1, 2, 4, 8, 8)
     dropout: float = 0.1
     fill_sigmas: tuple[float, ...] = (1.5, 4.0, 10.0)
@@ -94,6 +96,24 @@ class SparseFill(nn.Module):
         return torch.stack([fill, d], dim=2).permute(0, 3, 2, 1, 4, 5).reshape(b, -1, h, w)
 
 
+def _dropout(x: torch.Tensor, p: float) -> torch.Tensor:
+    """Inverted dropout at rate ``p`` (quantised to 1/65536), about twice as fast on CPU as
+    ``F.dropout``, whose per-element Bernoulli draws were a fifth of an S = 10 prediction.
+
+    Each 64-bit draw of the generator gives four 16-bit uniforms, laid out in ``x``'s own
+    memory order (channels-last included) so the masking is one streaming pass.
+    """
+    dense = x.is_contiguous() or x.is_contiguous(memory_format=torch.channels_last)
+    if not dense:
+        return F.dropout(x, p, training=True)
+    n = x.numel()
+    bits = torch.empty((n + 3) // 4, dtype=torch.int64, device=x.device)
+    # the full 64-bit range: a bare ``random_()`` stops at 2^63 - 1, whose top 16 bits are never negative
+    bits = bits.random_(-(2**63), None).view(torch.int16)[:n]
+    keep = torch.as_strided(bits, x.shape, x.stride()) >= round(p * 65536) - 32768
+    return torch.where(keep, x * (1.0 / (1.0 - p)), 0.0)
+
+
 class MCDropout(nn.Module):
     """Dropout that stays on when ``mc`` is set, whatever the module's train/eval mode."""
 
@@ -103,7 +123,9 @@ class MCDropout(nn.Module):
         self.mc = False
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return F.dropout(x, self.p, training=self.training or self.mc)
+        if self.p <= 0 or not (self.training or self.mc):
+            return x
+        return _dropout(x, self.p)
 
 
 def _block(c_in: int, c_out: int, p: float, convs: int = 1) -> nn.Sequential:
@@ -174,11 +196,13 @@ class BayesianUNet(nn.Module):
             # the fills are deterministic: computed once, then the S passes share them
             inputs = self._with_fill(x.unsqueeze(0))
             batch = inputs.expand(samples, *inputs.shape[1:]).contiguous(memory_format=torch.channels_last)
-            mean, logvar = self._body(batch)
+            mean, logvar = (t.contiguous() for t in self._body(batch))
         finally:
             self.set_mc(False)
             self.train(was_training)
-        return mean.mean(0), mean.var(0, unbiased=False), logvar.exp().mean(0)
+        # the reductions over S run several times faster on the default layout
+        average = mean.mean(0)
+        return average, (mean - average).square().mean(0), logvar.exp().mean(0)
 
 
 def gaussian_nll(
