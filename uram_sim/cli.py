@@ -625,14 +625,14 @@ def build_parser() -> argparse.ArgumentParser:
     trec.add_argument("--epochs", type=int, default=150)
     trec.add_argument("--batch-size", type=int, default=64)
     trec.add_argument("--lr", type=float, default=1e-3)
-    trec.add_argument("--width", type=int, default=12, help="channels of the first UNet stage")
+    trec.add_argument("--width", type=int, default=16, help="channels of the first UNet stage")
     trec.add_argument("--trajectory-mask-prob", type=float, default=0.5, help="share of flight-shaped radio masks")
     trec.add_argument("--nll-beta", type=float, default=0.5, help="β of the β-NLL (0: the paper's plain NLL)")
     trec.add_argument("--no-augment", action="store_true", help="no random rotations / mirrors of the maps")
     trec.add_argument(
         "--no-fill", action="store_true", help="no normalised-convolution front end (the paper's plain inputs)"
     )
-    trec.add_argument("--convs-per-stage", type=int, default=2, help="3 × 3 convolutions per UNet stage (the paper: 1)")
+    trec.add_argument("--convs-per-stage", type=int, default=1, help="3 × 3 convolutions per UNet stage (the paper: 1)")
     trec.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     trec.add_argument("--seed", type=int, default=0)
     trec.add_argument("--restart", action="store_true", help="ignore an existing checkpoint")

@@ -42,7 +42,8 @@ class SSConfig:
         loss: ``"reference"`` (the authors' staged loss) or ``"nll"``.
         sample_scaling: Weight of sampled cells in the reference loss.
         stages: ``(α, epochs)`` per training stage for the reference loss.
-        learning_rate: Adam step size.
+        learning_rate: Adam step size. 1e-3 (the UNet's) made the joint stage spike (loss
+            0.02 → 9.4 after the warm-up) on a 12-scene check; 3e-4 trained smoothly.
         batch_size: Maps per minibatch.
         max_grad_norm: Gradients are clipped to this norm. Without it a run on uram-150
             diverged at the start of the μ-only stage (loss 0.05 → 1162, and a collapsed
@@ -54,7 +55,7 @@ class SSConfig:
     loss: str = "reference"
     sample_scaling: float = 0.7
     stages: tuple[tuple[float, int], ...] = ((0.5, 20), (0.0, 10), (1.0, 10))
-    learning_rate: float = 1e-3
+    learning_rate: float = 3e-4
     batch_size: int = 64
     max_grad_norm: float = 1.0
 
@@ -113,6 +114,19 @@ class SpectrumSurveyingNet(nn.Module):
         self.std_branch, _, _ = _branch(3 * L, w)
         self.mean_out = nn.Conv2d(w, L, 4, padding="same")
         self.std_out = nn.Conv2d(w, L, 4, padding="same")
+        # He initialisation for the leaky ReLU (the reference's Keras layers use Glorot). With
+        # torch's default (or Glorot) each of the 26 stacked convolutions shrinks the signal's
+        # variance by about half, so at initialisation the output did not depend on the input
+        # (spread across inputs 2e-9) and training settled on one constant map for every input.
+        for m in self.modules():
+            if isinstance(m, nn.Conv2d):
+                nn.init.kaiming_normal_(m.weight, a=0.2, nonlinearity="leaky_relu")
+                nn.init.zeros_(m.bias)
+        # the heads start near a plausible answer: a mid-range mean and σ ≈ 0.1, with small
+        # input-dependent parts, so the first steps do not chase an output of size one
+        for head, bias in ((self.mean_out, 0.5), (self.std_out, math.log(0.1))):
+            head.weight.data.mul_(0.1)
+            nn.init.constant_(head.bias, bias)
 
     def _run(self, branch: nn.ModuleDict, x: torch.Tensor) -> torch.Tensor:
         size = x.shape[-2:]
@@ -183,21 +197,28 @@ def train_spectrum_surveying(
     heights = torch.tensor(grid.layer_heights_m, dtype=torch.float32)
     stages = cfg.stages if cfg.loss == "reference" else ((0.5, sum(e for _, e in cfg.stages)),)
     total_epochs = sum(e for _, e in stages)
+    branches = {
+        "mean": list(net.mean_branch.parameters()) + list(net.mean_out.parameters()),
+        "std": list(net.std_branch.parameters()) + list(net.std_out.parameters()),
+    }
+    # one Adam for every stage: a fresh optimiser at a stage's start takes full-size steps
+    # on every weight at once, which blew the μ-only stage up (loss 0.12 → 65) on uram-150
+    opt = torch.optim.Adam(net.parameters(), lr=cfg.learning_rate)
+    steps_per_epoch = math.ceil(len(maps.target) / cfg.batch_size)
     log, epoch = [], 0
     for alpha, epochs in stages:
-        params = (
-            list(net.mean_branch.parameters()) + list(net.mean_out.parameters())
-            if alpha == 0
-            else list(net.std_branch.parameters()) + list(net.std_out.parameters())
-            if alpha == 1
-            else list(net.parameters())
-        )
-        opt = torch.optim.Adam(params, lr=cfg.learning_rate)
-        for _ in range(epochs):
+        # α = 0 trains μ only, α = 1 σ only (the reference's stages); frozen weights get no step
+        frozen = branches["std"] if alpha == 0 else branches["mean"] if alpha == 1 else []
+        params = [p for p in net.parameters() if all(p is not q for q in frozen)]
+        for stage_epoch in range(epochs):
             ratio = tcfg.mask_ratio[0] + (tcfg.mask_ratio[1] - tcfg.mask_ratio[0]) * epoch / max(1, total_epochs - 1)
             order = rng.permutation(len(maps.target))
             losses = []
-            for b in range(math.ceil(len(order) / cfg.batch_size)):
+            for b in range(steps_per_epoch):
+                # a one-epoch linear warm-up of the step size at every stage's start
+                warm = min(1.0, (stage_epoch * steps_per_epoch + b + 1) / steps_per_epoch)
+                for group in opt.param_groups:
+                    group["lr"] = cfg.learning_rate * warm
                 idx = order[b * cfg.batch_size : (b + 1) * cfg.batch_size]
                 x, target, valid = make_inputs(maps, idx, 1 - ratio, tcfg, grid, rng, augment=tcfg.augment)
                 xs = ss_inputs(x, heights)
@@ -208,8 +229,10 @@ def train_spectrum_surveying(
                     )
                 else:
                     loss = gaussian_nll(mean, 2 * torch.log(std), target, valid)
-                opt.zero_grad()
+                opt.zero_grad(set_to_none=True)
                 loss.backward()
+                for p in frozen:
+                    p.grad = None  # Adam skips a parameter without a gradient
                 torch.nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)
                 opt.step()
                 losses.append(loss.item())

@@ -33,25 +33,26 @@ class UNetConfig:
 
     Attributes:
         layers: Altitude layers (input has ``2·layers + 2`` channels, output ``layers`` each head).
-        width: Channels of the first stage; stage k has ``width · multipliers[k]``. 12 rather
-            than 16 brings an S = 10 prediction from about 35 ms to about 20 ms on this
-            2-core machine (both with two convs per stage).
+        width: Channels of the first stage; stage k has ``width · multipliers[k]``. Width 12
+            would be faster but trained far worse: on the same 22 scenes its training NLL was
+            still 0.6 after 20 epochs, against 0.0 at width 16.
         multipliers: Channel multipliers of the stem and the four encoder stages.
         dropout: MC dropout rate.
         fill_sigmas: Scales [cells] of the :class:`SparseFill` front end (empty: the paper's
             plain inputs).
         convs_per_stage: 3 × 3 convolutions (each with ReLU) per stage before its dropout; the
-            paper's stages have one. Two scored a validation RMSE of 0.0990 against 0.1058
-            (dropout off; 0.0867 against 0.0870 as the mean of S = 10 passes) on the same
-            1 km flight and 2 % i.i.d. masks, for 1.15× the latency.
+            paper's stages have one. Two scored a validation RMSE of 0.0867 against 0.0870 as
+            the mean of S = 10 passes (0.0990 against 0.1058 with dropout off) on the same
+            1 km flight and 2 % i.i.d. masks, but an S = 10 prediction took 24–28 ms against
+            about 20 ms with one (2 threads, with this module's dropout).
     """
 
     layers: int = 4
-    width: int = 12
+    width: int = 16
     multipliers: tuple[int, ...] = (1, 2, 4, 8, 8)
     dropout: float = 0.1
     fill_sigmas: tuple[float, ...] = (1.5, 4.0, 10.0)
-    convs_per_stage: int = 2
+    convs_per_stage: int = 1
 
 
 class SparseFill(nn.Module):
