@@ -409,6 +409,7 @@ def build_dataset(
         manifest.setdefault("build", {}).setdefault("seconds", 0.0)
         manifest["build"]["seconds"] = round(manifest["build"]["seconds"] + result["build_seconds"], 1)
         save_manifest(folder, manifest)
+        write_card(folder, manifest)  # the card follows the build, which may stop at any scene
         bar.update(result["traced_tx"])
         conv = result["convergence"].get("rms_db_half", [])
         bar.set_postfix_str(
@@ -424,7 +425,7 @@ def build_dataset(
     for result in run_tasks(build_scene_shard, tasks, executor=executor, workers=workers):
         record(result)
     bar.close()
-    write_card(folder, manifest)
+    write_card(folder, manifest)  # also when nothing was left to build
     return manifest
 
 
