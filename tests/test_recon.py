@@ -298,10 +298,14 @@ def test_spectrum_surveying_trains_and_reconstructs(tmp_path, fixture_maps, loss
         train_spectrum_surveying,
     )
 
+    torch.manual_seed(0)
     net = SpectrumSurveyingNet(SSConfig(layers=2, width=4))
     mean, std = net(torch.rand(2, 4, 25, 25))
     assert mean.shape == std.shape == (2, 2, 25, 25) and (std > 0).all()
     assert not any("skip" in n for n, _ in net.named_modules())
+    # the input reaches the output through all 26 convolutions at initialisation (with
+    # torch's default initialisation the two maps differed by ~1e-9 and training collapsed)
+    assert (mean[0] - mean[1]).abs().mean() > 1e-3
     cfg = SSConfig(layers=2, width=4, loss=loss, stages=((0.5, 2), (0.0, 1), (1.0, 1)), batch_size=4)
     net, log = train_spectrum_surveying(fixture_maps, GRID, cfg, train_cfg=TrainConfig(batch_size=4))
     assert len(log) == 4 and np.isfinite([r["loss"] for r in log]).all()
