@@ -29,6 +29,7 @@ def main(argv: list[str]) -> int:
         return status
     table = (Path(out_dir) / "table.md").read_text(encoding="utf-8")
     body = table.split("\n", 1)[1].strip()  # without the report's own heading
+    body = body.replace("\n## ", "\n### ")  # its sections sit under the README's section
     command = shlex.join([".venv/bin/uram-sim", "bench", "closed-loop", *argv])
     block = f"{BEGIN}\nMade with `{command}` (`scripts/reproduce_table.py` passes its arguments on).\n\n{body}\n{END}"
     readme = ROOT / "README.md"

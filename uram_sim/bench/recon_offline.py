@@ -111,26 +111,38 @@ def run_offline_benchmark(cfg: OfflineBenchConfig, progress: Callable[[str], Non
     recs = {name: make_reconstructor(name) for name in cfg.reconstructors}
     rows = []
     rng = np.random.default_rng(cfg.seed)
-    for done, i in enumerate(picked, start=1):
+
+    def observe(i: int, kind: str, amount: float, geo_share: float) -> tuple[Observation, np.ndarray]:
         truth, valid, height = maps.target[i], maps.valid[i], maps.height[i]
+        if kind == "iid":
+            mask = iid_radio_mask(valid, amount, rng)
+        else:
+            mask = trajectory_radio_mask(valid, grid, 1.0, rng, max_length_m=amount * 1000.0)
+        values = np.clip(truth + rng.normal(0, cfg.noise_db / CLIP_DB, truth.shape), 0, 1)
+        geo = (
+            block_geometry_mask(grid.shape, 5, geo_share, rng)
+            if 0 < geo_share < 1
+            else np.full(grid.shape, geo_share >= 1)
+        )
+        obs = Observation(
+            grid,
+            np.where(mask, values, 0).astype(np.float32),
+            mask.astype(np.int32),
+            np.where(geo, height, 0).astype(np.float32),
+            geo,
+        )
+        return obs, mask
+
+    # one untimed call each first: a cold call (allocator, kernel selection) took 30 ms against
+    # 18 ms warm for the Bayesian UNet
+    warm_up, _ = observe(picked[0], "iid", 0.02, 1.0)
+    for rec in recs.values():
+        rec.reconstruct(warm_up)
+    rng = np.random.default_rng(cfg.seed)  # the benchmark's masks do not depend on the warm-up
+    for done, i in enumerate(picked, start=1):
+        truth, valid = maps.target[i], maps.valid[i]
         for kind, amount, geo_share in _settings(cfg):
-            if kind == "iid":
-                mask = iid_radio_mask(valid, amount, rng)
-            else:
-                mask = trajectory_radio_mask(valid, grid, 1.0, rng, max_length_m=amount * 1000.0)
-            values = np.clip(truth + rng.normal(0, cfg.noise_db / CLIP_DB, truth.shape), 0, 1)
-            geo = (
-                block_geometry_mask(grid.shape, 5, geo_share, rng)
-                if 0 < geo_share < 1
-                else np.full(grid.shape, geo_share >= 1)
-            )
-            obs = Observation(
-                grid,
-                np.where(mask, values, 0).astype(np.float32),
-                mask.astype(np.int32),
-                np.where(geo, height, 0).astype(np.float32),
-                geo,
-            )
+            obs, mask = observe(i, kind, amount, geo_share)
             for name, rec in recs.items():
                 t0 = time.perf_counter()
                 belief = rec.reconstruct(obs)
