@@ -3,6 +3,7 @@
 import json
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -76,6 +77,9 @@ def test_closed_loop_writes_the_reports_and_resumes(tmp_path):
     flown = {json.loads(x)["key"]: json.loads(x)["rmse"] for x in store.read_text().splitlines()}
     first = {json.loads(x)["key"]: json.loads(x)["rmse"] for x in lines}
     assert flown == pytest.approx(first)  # the same episode, flown again, gives the same result
+    # episodes flown with other settings never mix into the store
+    with pytest.raises(ValueError, match="holds episodes flown with other env"):
+        run_closed_loop(replace(cfg, env=replace(cfg.env, candidates=8)), progress=False)
 
 
 def test_closed_loop_in_a_process_pool_matches_one_process(tmp_path):

@@ -17,6 +17,7 @@ reports are rewritten from that store at the end:
 
 from __future__ import annotations
 
+import hashlib
 import io
 import json
 import math
@@ -39,6 +40,8 @@ from uram_sim.parallel import run_tasks
 from uram_sim.planning.planners import make_planner
 from uram_sim.radio.dataset import dataset_dir, load_manifest
 from uram_sim.radio.field import CLIP_DB
+
+AGENTS_DIR = Path(__file__).resolve().parents[2] / "agents"
 
 DISPLAY = {
     "ppo": "Proposed (PPO)",
@@ -215,6 +218,31 @@ def run_task(
     return {"key": task.key} | result.row() | {"planner": task.planner}  # the name the table is keyed by
 
 
+def agents_digest(root: Path = AGENTS_DIR) -> str:
+    """SHA-256 over the shipped agents' weights (``agents/*/model.*``): a store's episodes
+    are only comparable with episodes flown by the same weights."""
+    h = hashlib.sha256()
+    for path in sorted(root.glob("*/model.*")):
+        h.update(path.relative_to(root).as_posix().encode())
+        h.update(path.read_bytes())
+    return h.hexdigest()
+
+
+def _check_stamp(out: Path, stamp: dict[str, Any], has_rows: bool) -> None:
+    """Refuse to add to a store whose episodes were flown with other settings or weights."""
+    path = out / "config.json"
+    if not has_rows or not path.is_file():
+        return
+    previous = json.loads(path.read_text(encoding="utf-8")).get("stamp")
+    now = json.loads(json.dumps(stamp, default=str))  # the types the file holds
+    if previous is not None and previous != now:
+        changed = sorted(k for k in now if previous.get(k) != now[k])
+        raise ValueError(
+            f"{out}/ holds episodes flown with other {' and '.join(changed)} than this run's; "
+            "give this run another --out-dir, or delete that folder to fly everything again"
+        )
+
+
 def run_closed_loop(cfg: ClosedLoopConfig, progress: bool = True) -> dict[str, Any]:
     """Fly every pending episode, then rewrite the reports; returns the summary."""
     out = Path(cfg.out_dir)
@@ -225,7 +253,10 @@ def run_closed_loop(cfg: ClosedLoopConfig, progress: bool = True) -> dict[str, A
     done = {r["key"] for r in store.rows()}
     pending = [t for t in tasks if t.key not in done]
     env = replace(cfg.env, dataset=cfg.dataset)
-    atomic_write_text(out / "config.json", json.dumps(asdict(cfg) | {"env": asdict(env)}, indent=1) + "\n")
+    stamp = {"env": asdict(env), "planner_kwargs": cfg.planner_kwargs, "agents_sha256": agents_digest()}
+    _check_stamp(out, stamp, has_rows=bool(done))
+    doc = asdict(cfg) | {"env": asdict(env), "stamp": stamp}
+    atomic_write_text(out / "config.json", json.dumps(doc, indent=1, default=str) + "\n")
     bar = tqdm(total=len(tasks), initial=len(tasks) - len(pending), desc="closed loop", disable=not progress)
     t0 = time.perf_counter()
     work = [(env, t, cfg.threads, cfg.planner_kwargs.get(t.planner, {})) for t in pending]
