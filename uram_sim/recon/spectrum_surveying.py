@@ -60,9 +60,23 @@ class SSConfig:
     max_grad_norm: float = 1.0
 
 
+class SameConv2d(nn.Conv2d):
+    """A stride-1 convolution whose output has the input's size, also for even kernels: the
+    extra row and column of padding go after, as Keras' and torch's ``"same"`` put them.
+    Padding explicitly avoids torch's warning and copy for ``padding="same"`` with even kernels.
+    """
+
+    def __init__(self, c_in: int, c_out: int, k: int) -> None:
+        super().__init__(c_in, c_out, k)
+        self._pad = ((k - 1) // 2, k // 2) * 2  # (left, right, top, bottom)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return super().forward(F.pad(x, self._pad))
+
+
 def _branch(c_in: int, w: int) -> tuple[nn.ModuleDict, list, list]:
     def conv(a: int, b: int, k: int) -> nn.Conv2d:
-        return nn.Conv2d(a, b, k, padding="same")
+        return SameConv2d(a, b, k)
 
     enc = [
         conv(c_in, w, 4),
@@ -112,8 +126,8 @@ class SpectrumSurveyingNet(nn.Module):
         w, L = cfg.width, cfg.layers
         self.mean_branch, self._enc_plan, self._dec_plan = _branch(2 * L, w)
         self.std_branch, _, _ = _branch(3 * L, w)
-        self.mean_out = nn.Conv2d(w, L, 4, padding="same")
-        self.std_out = nn.Conv2d(w, L, 4, padding="same")
+        self.mean_out = SameConv2d(w, L, 4)
+        self.std_out = SameConv2d(w, L, 4)
         # He initialisation for the leaky ReLU (the reference's Keras layers use Glorot). With
         # torch's default (or Glorot) each of the 26 stacked convolutions shrinks the signal's
         # variance by about half, so at initialisation the output did not depend on the input
