@@ -110,9 +110,10 @@ def run_offline_benchmark(cfg: OfflineBenchConfig, progress: Callable[[str], Non
     picked = benchmark_fields(len(maps.target), cfg.max_maps)
     recs = {name: make_reconstructor(name) for name in cfg.reconstructors}
     rows = []
-    rng = np.random.default_rng(cfg.seed)
 
-    def observe(i: int, kind: str, amount: float, geo_share: float) -> tuple[Observation, np.ndarray]:
+    def observe(
+        i: int, kind: str, amount: float, geo_share: float, rng: np.random.Generator
+    ) -> tuple[Observation, np.ndarray]:
         truth, valid, height = maps.target[i], maps.valid[i], maps.height[i]
         if kind == "iid":
             mask = iid_radio_mask(valid, amount, rng)
@@ -134,15 +135,16 @@ def run_offline_benchmark(cfg: OfflineBenchConfig, progress: Callable[[str], Non
         return obs, mask
 
     # one untimed call each first: a cold call (allocator, kernel selection) took 30 ms against
-    # 18 ms warm for the Bayesian UNet
-    warm_up, _ = observe(picked[0], "iid", 0.02, 1.0)
+    # 18 ms warm for the Bayesian UNet; it draws from its own generator, so the benchmark's
+    # masks do not depend on it
+    warm_up, _ = observe(picked[0], "iid", 0.02, 1.0, np.random.default_rng(cfg.seed + 1))
     for rec in recs.values():
         rec.reconstruct(warm_up)
-    rng = np.random.default_rng(cfg.seed)  # the benchmark's masks do not depend on the warm-up
+    rng = np.random.default_rng(cfg.seed)
     for done, i in enumerate(picked, start=1):
         truth, valid = maps.target[i], maps.valid[i]
         for kind, amount, geo_share in _settings(cfg):
-            obs, mask = observe(i, kind, amount, geo_share)
+            obs, mask = observe(i, kind, amount, geo_share, rng)
             for name, rec in recs.items():
                 t0 = time.perf_counter()
                 belief = rec.reconstruct(obs)

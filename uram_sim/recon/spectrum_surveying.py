@@ -223,7 +223,7 @@ def train_spectrum_surveying(
     for alpha, epochs in stages:
         # α = 0 trains μ only, α = 1 σ only (the reference's stages); frozen weights get no step
         frozen = branches["std"] if alpha == 0 else branches["mean"] if alpha == 1 else []
-        params = [p for p in net.parameters() if all(p is not q for q in frozen)]
+        params = branches["mean"] if alpha == 0 else branches["std"] if alpha == 1 else list(net.parameters())
         for stage_epoch in range(epochs):
             ratio = tcfg.mask_ratio[0] + (tcfg.mask_ratio[1] - tcfg.mask_ratio[0]) * epoch / max(1, total_epochs - 1)
             order = rng.permutation(len(maps.target))
