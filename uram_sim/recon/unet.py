@@ -39,7 +39,11 @@ class UNetConfig:
         multipliers: Channel multipliers of the stem and the four encoder stages.
         dropout: MC dropout rate.
         fill_sigmas: Scales [cells] of the :class:`SparseFill` front end (empty: the paper's
-            plain inputs).
+            plain inputs). A kriged map per layer as a further input (separable Matérn-5/2,
+            length scales picked per map by marginal likelihood, as good as the fitted GP on
+            its own) did not help: after 60 epochs on 68 scenes it scored 0.0936 RMSE at 2 %
+            i.i.d. on 12 test fields against 0.0767 for this configuration (200 epochs), and
+            its uncertainty ranked errors far worse (Spearman 0.18 against 0.60).
         convs_per_stage: 3 × 3 convolutions (each with ReLU) per stage before its dropout; the
             paper's stages have one. Two scored a validation RMSE of 0.0867 against 0.0870 as
             the mean of S = 10 passes (0.0990 against 0.1058 with dropout off) on the same
