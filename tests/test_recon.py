@@ -307,8 +307,21 @@ def test_spectrum_surveying_trains_and_reconstructs(tmp_path, fixture_maps, loss
     # torch's default initialisation the two maps differed by ~1e-9 and training collapsed)
     assert (mean[0] - mean[1]).abs().mean() > 1e-3
     cfg = SSConfig(layers=2, width=4, loss=loss, stages=((0.5, 2), (0.0, 1), (1.0, 1)), batch_size=4)
-    net, log = train_spectrum_surveying(fixture_maps, GRID, cfg, train_cfg=TrainConfig(batch_size=4))
-    assert len(log) == 4 and np.isfinite([r["loss"] for r in log]).all()
+    out = tmp_path / "ss"
+    tcfg = TrainConfig(batch_size=4)
+    short = replace(cfg, stages=((0.5, 2), (0.0, 1), (1.0, 0)))
+    train_spectrum_surveying(fixture_maps, GRID, short, train_cfg=tcfg, out_dir=out, val_fraction=0.5)
+    with pytest.raises(ValueError, match=r"other settings.*--restart"):
+        train_spectrum_surveying(fixture_maps, GRID, cfg, train_cfg=tcfg, out_dir=out, val_fraction=0.5)
+    (out / "checkpoint.pt").unlink()
+    _, full = train_spectrum_surveying(fixture_maps, GRID, cfg, train_cfg=tcfg, out_dir=out, val_fraction=0.5)
+    # an interruption after epoch 2: the resumed run keeps epochs 1–2 and trains 3–4
+    ckpt = torch.load(out / "checkpoint.pt", weights_only=False)
+    torch.save({**ckpt, "log": ckpt["log"][:2]}, out / "checkpoint.pt")
+    net, log = train_spectrum_surveying(fixture_maps, GRID, cfg, train_cfg=tcfg, out_dir=out, val_fraction=0.5)
+    assert log[:2] == full[:2] and [r["epoch"] for r in log] == [1, 2, 3, 4]
+    assert len((out / "log.csv").read_text().splitlines()) == 5
+    assert len(log) == 4 and np.isfinite([r["loss"] for r in log]).all() and all("val_rmse" in r for r in log)
     save_spectrum_surveying(net, tmp_path / "ss.pt")
     belief = make_reconstructor("spectrum_surveying", model_path=tmp_path / "ss.pt").reconstruct(
         _observation(fixture_maps.target[0], fixture_maps.valid[0], 0.05)

@@ -390,11 +390,20 @@ def cmd_train_spectrum_surveying(args: argparse.Namespace) -> None:
     e = args.epochs
     stages = ((0.5, e // 2), (0.0, e // 4), (1.0, e - e // 2 - e // 4))
     cfg = SSConfig(layers=maps.target.shape[1], loss=args.loss, width=args.width, stages=stages)
-    net, log = train_spectrum_surveying(maps, grid, cfg, seed=args.seed, progress=True)
+    net, log = train_spectrum_surveying(
+        maps,
+        grid,
+        cfg,
+        seed=args.seed,
+        progress=True,
+        out_dir=args.out_dir,
+        resume=not args.restart,
+        val_fraction=args.val_fraction,
+    )
     out = Path(args.out_dir) / "model.pt"
-    out.parent.mkdir(parents=True, exist_ok=True)
     save_spectrum_surveying(net, out, {"dataset": args.dataset, "train_maps": len(maps.target), "log": log})
-    print(f"wrote {out}")
+    tail = f", validation RMSE {log[-1]['val_rmse']:.4f}" if "val_rmse" in log[-1] else ""
+    print(f"wrote {out}{tail}")
 
 
 def cmd_bench_env(args: argparse.Namespace) -> None:
@@ -653,6 +662,8 @@ def build_parser() -> argparse.ArgumentParser:
     tss.add_argument("--epochs", type=int, default=40, help="in the reference proportions: ½ joint, ¼ μ, ¼ σ")
     tss.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     tss.add_argument("--seed", type=int, default=0)
+    tss.add_argument("--val-fraction", type=float, default=0.1, help="share of the scenes held out for validation")
+    tss.add_argument("--restart", action="store_true", help="ignore an existing checkpoint")
     tss.set_defaults(func=cmd_train_spectrum_surveying)
 
     tpol = train.add_parser("policy", help="PPO training of the transformer policy on the RL subset; resumes")

@@ -148,7 +148,9 @@ class OccupancyMap:
             samples = surf.camera_m + delta[ray] * frac
             idx, inside = g.index(samples)
             idx = idx[inside]
-            flat = np.unique(np.ravel_multi_index((idx[:, 0], idx[:, 1], idx[:, 2]), g.shape))
+            # repeated voxels are harmless here (each gets the same value), and sorting them
+            # out with ``np.unique`` took a sixth of a frame's fusion
+            flat = np.ravel_multi_index((idx[:, 0], idx[:, 1], idx[:, 2]), g.shape)
             free_flat = evidence.reshape(-1)
             free_flat[flat[free_flat[flat] != OCCUPIED]] = FREE
         # hits are occupied; ground hits sit at z = 0 up to rounding, inside the grid's floor

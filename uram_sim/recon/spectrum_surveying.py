@@ -197,16 +197,33 @@ def reference_loss(
 
 
 def train_spectrum_surveying(
-    maps: Any, grid: Any, config: SSConfig | None = None, train_cfg: Any = None, seed: int = 0, progress: bool = False
+    maps: Any,
+    grid: Any,
+    config: SSConfig | None = None,
+    train_cfg: Any = None,
+    seed: int = 0,
+    progress: bool = False,
+    out_dir: str | Path | None = None,
+    resume: bool = True,
+    val_fraction: float = 0.0,
 ) -> tuple[SpectrumSurveyingNet, list[dict[str, float]]]:
-    """Train on the maps with the same masks as the Bayesian UNet (``train_cfg``: a TrainConfig)."""
-    from uram_sim.recon.train import TrainConfig, make_inputs
+    """Train on the maps with the same masks as the Bayesian UNet (``train_cfg``: a TrainConfig).
+
+    With ``val_fraction`` > 0 that share of the scenes is held out, and every epoch's log
+    row gets the validation RMSE of the mean at the offline benchmark's headline settings
+    (as the UNet's training reports it). With ``out_dir``, ``checkpoint.pt`` and ``log.csv``
+    are written there atomically after every epoch, and ``resume`` continues from the
+    checkpoint (which must be of the same settings).
+    """
+    from uram_sim.fileio import atomic_write_csv
+    from uram_sim.recon.train import TrainConfig, make_inputs, split_validation
     from uram_sim.recon.unet import gaussian_nll
 
     cfg = config or SSConfig(layers=maps.target.shape[1])
     tcfg = train_cfg or TrainConfig()
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
+    train, val = split_validation(maps, val_fraction, seed)
     net = SpectrumSurveyingNet(cfg)
     heights = torch.tensor(grid.layer_heights_m, dtype=torch.float32)
     stages = cfg.stages if cfg.loss == "reference" else ((0.5, sum(e for _, e in cfg.stages)),)
@@ -218,23 +235,40 @@ def train_spectrum_surveying(
     # one Adam for every stage: a fresh optimiser at a stage's start takes full-size steps
     # on every weight at once, which blew the μ-only stage up (loss 0.12 → 65) on uram-150
     opt = torch.optim.Adam(net.parameters(), lr=cfg.learning_rate)
-    steps_per_epoch = math.ceil(len(maps.target) / cfg.batch_size)
-    log, epoch = [], 0
+    settings = {"config": asdict(cfg), "seed": seed, "val_fraction": val_fraction, "maps": len(maps.target)}
+    ckpt_path = Path(out_dir) / "checkpoint.pt" if out_dir is not None else None
+    log: list[dict[str, float]] = []
+    if ckpt_path is not None and resume and ckpt_path.is_file():
+        ckpt = torch.load(ckpt_path, weights_only=False)
+        if ckpt["settings"] != settings:
+            raise ValueError(
+                f"{ckpt_path} was written with other settings ({ckpt['settings']}, now {settings}); "
+                "restart training (--restart) or use another --out-dir"
+            )
+        net.load_state_dict(ckpt["model"])
+        opt.load_state_dict(ckpt["optimizer"])
+        rng, log = ckpt["rng"], ckpt["log"]
+    steps_per_epoch = math.ceil(len(train.target) / cfg.batch_size)
+    epoch = 0
     for alpha, epochs in stages:
         # α = 0 trains μ only, α = 1 σ only (the reference's stages); frozen weights get no step
         frozen = branches["std"] if alpha == 0 else branches["mean"] if alpha == 1 else []
         params = branches["mean"] if alpha == 0 else branches["std"] if alpha == 1 else list(net.parameters())
         for stage_epoch in range(epochs):
+            if epoch < len(log):  # done before the checkpoint
+                epoch += 1
+                continue
             ratio = tcfg.mask_ratio[0] + (tcfg.mask_ratio[1] - tcfg.mask_ratio[0]) * epoch / max(1, total_epochs - 1)
-            order = rng.permutation(len(maps.target))
+            order = rng.permutation(len(train.target))
             losses = []
+            net.train()
             for b in range(steps_per_epoch):
                 # a one-epoch linear warm-up of the step size at every stage's start
                 warm = min(1.0, (stage_epoch * steps_per_epoch + b + 1) / steps_per_epoch)
                 for group in opt.param_groups:
                     group["lr"] = cfg.learning_rate * warm
                 idx = order[b * cfg.batch_size : (b + 1) * cfg.batch_size]
-                x, target, valid = make_inputs(maps, idx, 1 - ratio, tcfg, grid, rng, augment=tcfg.augment)
+                x, target, valid = make_inputs(train, idx, 1 - ratio, tcfg, grid, rng, augment=tcfg.augment)
                 xs = ss_inputs(x, heights)
                 mean, std = net(xs)
                 if cfg.loss == "reference":
@@ -251,10 +285,43 @@ def train_spectrum_surveying(
                 opt.step()
                 losses.append(loss.item())
             epoch += 1
-            log.append({"epoch": epoch, "alpha": alpha, "loss": float(np.mean(losses))})
+            row = {"epoch": epoch, "alpha": alpha, "loss": float(np.mean(losses))}
+            if len(val.target):
+                row["val_rmse"] = _validation_rmse(net, val, tcfg, grid, heights)
+            log.append(row)
+            if ckpt_path is not None:
+                ckpt_path.parent.mkdir(parents=True, exist_ok=True)
+                atomic_write_csv(ckpt_path.parent / "log.csv", log)
+                save_torch(
+                    {
+                        "model": net.state_dict(),
+                        "optimizer": opt.state_dict(),
+                        "rng": rng,
+                        "log": log,
+                        "settings": settings,
+                    },
+                    ckpt_path,
+                )
             if progress:
-                print(f"spectrum surveying epoch {epoch}/{total_epochs} (α={alpha}): loss {log[-1]['loss']:.5f}")
+                extra = f", validation RMSE {row['val_rmse']:.4f}" if "val_rmse" in row else ""
+                print(f"spectrum surveying epoch {epoch}/{total_epochs} (α={alpha}): loss {row['loss']:.5f}{extra}")
+    net.eval()
     return net, log
+
+
+@torch.no_grad()
+def _validation_rmse(net: SpectrumSurveyingNet, val: Any, tcfg: Any, grid: Any, heights: torch.Tensor) -> float:
+    """RMSE of the mean on the validation maps, half at 2 % i.i.d. and half through a 1 km
+    flight, with the same masks every epoch (the UNet's validation settings)."""
+    from uram_sim.recon.train import VALIDATION_FLIGHT_KM, VALIDATION_KEEP, make_inputs
+
+    net.eval()
+    rng = np.random.default_rng(12345)
+    x, target, valid = make_inputs(
+        val, np.arange(len(val.target)), VALIDATION_KEEP, tcfg, grid, rng, flight_km=VALIDATION_FLIGHT_KM
+    )
+    mean, _ = net(ss_inputs(x, heights))
+    return float((((mean.clamp(0, 1) - target) ** 2 * valid).sum() / valid.sum()).sqrt())
 
 
 def save_spectrum_surveying(net: SpectrumSurveyingNet, path: str | Path, stats: dict[str, Any] | None = None) -> None:

@@ -175,8 +175,18 @@ def make_inputs(
 
 def _split_scenes(scenes: list[str], fraction: float, seed: int) -> set[str]:
     unique = sorted(set(scenes))
-    n_val = max(1, round(fraction * len(unique))) if len(unique) > 1 else 0
+    n_val = max(1, round(fraction * len(unique))) if len(unique) > 1 and fraction > 0 else 0
     return set(np.random.default_rng(seed).permutation(unique)[:n_val].tolist())
+
+
+def split_validation(maps: MapSet, fraction: float, seed: int) -> tuple[MapSet, MapSet]:
+    """Training and validation maps, split by scene (a share ``fraction`` of the scenes held out)."""
+    val_scenes = _split_scenes(maps.scene, fraction, seed)
+    is_val = np.array([s in val_scenes for s in maps.scene])
+    train, val = _subset(maps, ~is_val), _subset(maps, is_val)
+    if len(train.target) == 0:
+        raise ValueError(f"no training maps left after holding out {fraction:.0%} of the scenes; lower val_fraction")
+    return train, val
 
 
 def _subset(maps: MapSet, keep: np.ndarray) -> MapSet:
@@ -224,11 +234,7 @@ def train_bayes_unet(cfg: TrainConfig, resume: bool = True, progress: bool = Tru
     maps, grid = load_maps(cfg.dataset)
     if maps.target.shape[1] != cfg.unet.layers:
         raise ValueError(f"the dataset has {maps.target.shape[1]} layers, UNetConfig.layers is {cfg.unet.layers}")
-    val_scenes = _split_scenes(maps.scene, cfg.val_fraction, cfg.seed)
-    is_val = np.array([s in val_scenes for s in maps.scene])
-    train, val = _subset(maps, ~is_val), _subset(maps, is_val)
-    if len(train.target) == 0:
-        raise ValueError("no training maps left after the validation split; lower val_fraction")
+    train, val = split_validation(maps, cfg.val_fraction, cfg.seed)
     model = BayesianUNet(cfg.unet).to(memory_format=torch.channels_last)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.learning_rate)
     steps_per_epoch = max(1, math.ceil(len(train.target) / cfg.batch_size))
