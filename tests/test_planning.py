@@ -88,16 +88,30 @@ def test_lawnmower_follows_its_lanes():
 
 
 def test_surrogate_removes_uncertainty_along_the_path():
-    from uram_sim.planning.search import Surrogate
+    from uram_sim.planning.search import Surrogate, _densify
 
-    grid = GridSpec(cell_m=10.0, shape=(10, 10), layer_heights_m=(10.0, 30.0))
+    grid = GridSpec(cell_m=10.0, shape=(10, 12), layer_heights_m=(10.0, 30.0))
     s = Surrogate()
-    cells = s.cell_points(grid)
+    x, y = grid.cell_centers()
+    cells = np.column_stack(
+        [np.tile(x.ravel(), 2), np.tile(y.ravel(), 2), np.repeat(grid.layer_heights_m, x.size)]
+    )  # layer-major, as the uncertainty is flattened
     u = np.ones(len(cells))
-    after = s.apply(u, cells, np.array([[5.0, 55.0, 10.0], [95.0, 55.0, 10.0]]))
-    near = (np.abs(cells[:, 1] - 55) < 1) & (cells[:, 2] == 10)
+    after = s.apply(u, grid, np.array([[5.0, 55.0, 10.0], [95.0, 55.0, 10.0]]))
+    near = (np.abs(cells[:, 1] - 55) < 1) & (cells[:, 2] == 10) & (cells[:, 0] < 95)
     far = np.abs(cells[:, 1] - 55) > 30
     assert after[near].max() < 0.5 and np.allclose(after[far], 1.0)
+    # the box-wise update is the per-cell definition: every cell within 3ℓ (per axis) of a
+    # measurement point is scaled by 1 − κ·exp(−d²/2ℓ²)
+    rng = np.random.default_rng(0)
+    u = rng.random(len(cells))
+    path = np.array([[3.0, 7.0, 12.0], [60.0, 80.0, 25.0], [110.0, 20.0, 33.0]])
+    expected = u.copy()
+    for p in _densify(path, s.spacing_m):
+        hit = np.abs(cells - p).max(axis=1) < 3 * s.length_m
+        d2 = ((cells[hit] - p) ** 2).sum(axis=1)
+        expected[hit] *= 1 - s.strength * np.exp(-d2 / (2 * s.length_m**2))
+    np.testing.assert_allclose(s.apply(u, grid, path), expected, rtol=1e-12)
 
 
 @pytest.mark.parametrize("name", ["cmaes", "mcts"])
