@@ -13,6 +13,7 @@ from uram_sim.bench.closed_loop import ClosedLoopConfig, EpisodeStore, markdown_
 from uram_sim.envs import RadioMappingConfig, RadioMappingEnv
 from uram_sim.envs.rollout import run_episode
 from uram_sim.planning.planners import available_planners, make_planner
+from uram_sim.sim.scene import SceneConfig
 
 
 def _env(**kw):
@@ -47,7 +48,7 @@ def test_run_episode_records_every_step_within_the_budget():
     env.close()
 
 
-def test_closed_loop_writes_the_reports_and_resumes(tmp_path):
+def test_closed_loop_writes_the_reports_and_resumes(tmp_path, monkeypatch):
     cfg = _bench(tmp_path)
     tasks = plan_tasks(cfg)
     assert len(tasks) == 2 * 2 * 2 and len({t.key for t in tasks}) == len(tasks)  # 2 episodes × 2 planners × 2 budgets
@@ -80,6 +81,12 @@ def test_closed_loop_writes_the_reports_and_resumes(tmp_path):
     # episodes flown with other settings never mix into the store
     with pytest.raises(ValueError, match="holds episodes flown with other env"):
         run_closed_loop(replace(cfg, env=replace(cfg.env, candidates=8)), progress=False)
+    # nor do episodes flown in other physics (the scene settings are not the env's config)
+    import uram_sim.bench.closed_loop as closed_loop
+
+    monkeypatch.setattr(closed_loop, "scene_config", lambda camera: SceneConfig(timestep_s=0.001, camera=camera))
+    with pytest.raises(ValueError, match="holds episodes flown with other scene"):
+        run_closed_loop(cfg, progress=False)
 
 
 def test_closed_loop_in_a_process_pool_matches_one_process(tmp_path):

@@ -161,6 +161,21 @@ def test_unet_shapes_mc_dropout_and_learning():
     assert loss.item() < first
 
 
+def test_bf16_prediction_matches_float32_and_precision_is_checked(tmp_path):
+    torch.manual_seed(0)
+    net = BayesianUNet(UNetConfig(layers=2, width=8)).to(memory_format=torch.channels_last)
+    x = torch.rand(6, 25, 25)
+    torch.manual_seed(1)
+    mean, epistemic, aleatoric = net.predict(x, samples=8)
+    torch.manual_seed(1)
+    mean16, epistemic16, aleatoric16 = net.predict(x, samples=8, bf16=True)
+    assert mean16.dtype == epistemic16.dtype == torch.float32  # the reduction stays in float32
+    assert (mean16 - mean).abs().max() < 0.02 and (epistemic16 > 0).any()
+    assert torch.allclose(aleatoric16, aleatoric, rtol=0.1)
+    with pytest.raises(ValueError, match="precision must be one of"):
+        make_reconstructor("bayes_unet", precision="fp16")
+
+
 @pytest.mark.parametrize("layout", [torch.contiguous_format, torch.channels_last])
 def test_fast_dropout_drops_its_rate_independently_and_keeps_the_expectation(layout):
     torch.manual_seed(0)

@@ -33,8 +33,9 @@ import numpy as np
 from scipy import stats as sps
 from tqdm import tqdm
 
-from uram_sim.envs.radio_mapping import RadioMappingConfig, RadioMappingEnv
+from uram_sim.envs.radio_mapping import RadioMappingConfig, RadioMappingEnv, scene_config
 from uram_sim.envs.rollout import run_episode
+from uram_sim.recon.unet import native_bf16
 from uram_sim.fileio import atomic_write_bytes, atomic_write_csv, atomic_write_text
 from uram_sim.parallel import run_tasks
 from uram_sim.planning.planners import make_planner
@@ -253,7 +254,14 @@ def run_closed_loop(cfg: ClosedLoopConfig, progress: bool = True) -> dict[str, A
     done = {r["key"] for r in store.rows()}
     pending = [t for t in tasks if t.key not in done]
     env = replace(cfg.env, dataset=cfg.dataset)
-    stamp = {"env": asdict(env), "planner_kwargs": cfg.planner_kwargs, "agents_sha256": agents_digest()}
+    stamp = {
+        "env": asdict(env),
+        "scene": asdict(scene_config(env.camera)),
+        "planner_kwargs": cfg.planner_kwargs,
+        "agents_sha256": agents_digest(),
+        # the Bayesian UNet runs in bfloat16 where the CPU has it in hardware
+        "native_bf16": native_bf16(),
+    }
     _check_stamp(out, stamp, has_rows=bool(done))
     doc = asdict(cfg) | {"env": asdict(env), "stamp": stamp}
     atomic_write_text(out / "config.json", json.dumps(doc, indent=1, default=str) + "\n")

@@ -101,7 +101,12 @@ def _compiled(folder: str, scene_id: str, camera: DepthCameraConfig) -> tuple[An
     entry = next(s for s in manifest["scenes"] if s["id"] == scene_id)
     city = load_city(f"{folder}/{entry['city']}")
     grid = grid_from_doc(manifest["grid"])
-    return city, compile_scene(city, config=SceneConfig(camera=camera)), valid_cells(city, grid)
+    return city, compile_scene(city, config=scene_config(camera)), valid_cells(city, grid)
+
+
+def scene_config(camera: DepthCameraConfig) -> SceneConfig:
+    """The MuJoCo scene settings the environment flies in (physics step, camera)."""
+    return SceneConfig(camera=camera)
 
 
 class RadioMappingEnv(gym.Env):

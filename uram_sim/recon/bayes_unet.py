@@ -9,8 +9,9 @@ import torch
 
 from uram_sim.recon.belief import Belief, Observation
 from uram_sim.recon.registry import register_reconstructor
-from uram_sim.recon.unet import BayesianUNet, UNetConfig
+from uram_sim.recon.unet import BayesianUNet, UNetConfig, native_bf16
 
+PRECISIONS = ("auto", "fp32", "bf16")
 DEFAULT_MODEL = Path(__file__).resolve().parents[2] / "agents" / "bayes_unet" / "model.pt"
 
 
@@ -42,13 +43,22 @@ class BayesUNetReconstructor:
         model_path: A ``model.pt`` written by ``uram-sim train recon``.
         samples: MC passes S (default: the one stored with the model).
         threads: Torch CPU threads (``None``: leave torch's setting, which the caller owns).
+        precision: ``"fp32"``, ``"bf16"`` (the convolutions in bfloat16), or ``"auto"``:
+            bfloat16 where the CPU has it in hardware (:func:`~uram_sim.recon.unet.native_bf16`).
     """
 
     name = "bayes_unet"
 
     def __init__(
-        self, model_path: str | Path = DEFAULT_MODEL, samples: int | None = None, threads: int | None = None
+        self,
+        model_path: str | Path = DEFAULT_MODEL,
+        samples: int | None = None,
+        threads: int | None = None,
+        precision: str = "auto",
     ) -> None:
+        if precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+        self.bf16 = precision == "bf16" or (precision == "auto" and native_bf16())
         if threads is not None:
             torch.set_num_threads(threads)
         self.model, record = load_model(model_path)
@@ -57,7 +67,7 @@ class BayesUNetReconstructor:
 
     def reconstruct(self, observation: Observation) -> Belief:
         x = torch.from_numpy(observation.network_input())
-        mean, epistemic, aleatoric = self.model.predict(x, self.samples)
+        mean, epistemic, aleatoric = self.model.predict(x, self.samples, bf16=self.bf16)
         return Belief(
             mean.numpy().astype(np.float32),
             epistemic.numpy().astype(np.float32),

@@ -272,7 +272,9 @@ class DroneSim:
     def _moved_enough(self) -> bool:
         if self._min_move_m <= 0 or self._last_frame_at is None:
             return True
-        d = self.data.qpos[0:3] - self._last_frame_at
+        # the camera's own pose, as a frame records it (MuJoCo's poses are those of the state
+        # before the last step's integration, one step behind ``qpos``)
+        d = self.data.cam_xpos[self.scene.depth_camera_id] - self._last_frame_at
         return float(d @ d) >= self._min_move_m**2
 
     def close(self) -> None:
@@ -353,7 +355,7 @@ class DroneSim:
                 c0 = time.perf_counter()
                 frames.append(self.camera.capture(d, float(d.time)))
                 self.camera_seconds += time.perf_counter() - c0
-                self._last_frame_at = d.qpos[0:3].copy()
+                self._last_frame_at = frames[-1].position_m.copy()
                 self._next_frame_s += self._frame_period_s * max(
                     1, math.floor((d.time - self._next_frame_s) / self._frame_period_s) + 1
                 )

@@ -77,7 +77,10 @@ class SceneConfig:
     """Settings of :func:`compile_scene`.
 
     Attributes:
-        timestep_s: Physics step [s].
+        timestep_s: Physics step [s]. 5 ms is two steps per control period at 100 Hz and a
+            fifth of the motors' 25 ms lag. Against 2 ms it tracked the flight checks' 20
+            random segments as closely (cross-track RMS 0.0159 against 0.0160 m, worst
+            arrival 6 against 11 mm) in two thirds of the time.
         ground_margin_m: The ground plane extends this far beyond the city [m].
         ceiling_m: Top of the flyable space, used for depth range and camera clipping [m].
         chase_offset_m: Chase camera position relative to the drone, in the world frame [m].
@@ -85,7 +88,7 @@ class SceneConfig:
         camera: The depth camera.
     """
 
-    timestep_s: float = 0.002
+    timestep_s: float = 0.005
     ground_margin_m: float = 100.0
     ceiling_m: float = 150.0
     chase_offset_m: tuple[float, float, float] = (-5.0, -5.0, 3.0)
