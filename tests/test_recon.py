@@ -166,7 +166,7 @@ def test_bf16_prediction_matches_float32_and_precision_is_checked(tmp_path):
     net = BayesianUNet(UNetConfig(layers=2, width=8)).to(memory_format=torch.channels_last)
     x = torch.rand(6, 25, 25)
     torch.manual_seed(1)
-    mean, epistemic, aleatoric = net.predict(x, samples=8)
+    mean, _, aleatoric = net.predict(x, samples=8)
     torch.manual_seed(1)
     mean16, epistemic16, aleatoric16 = net.predict(x, samples=8, bf16=True)
     assert mean16.dtype == epistemic16.dtype == torch.float32  # the reduction stays in float32
