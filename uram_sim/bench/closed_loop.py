@@ -35,12 +35,12 @@ from tqdm import tqdm
 
 from uram_sim.envs.radio_mapping import RadioMappingConfig, RadioMappingEnv, scene_config
 from uram_sim.envs.rollout import run_episode
-from uram_sim.recon.unet import native_bf16
 from uram_sim.fileio import atomic_write_bytes, atomic_write_csv, atomic_write_text
 from uram_sim.parallel import run_tasks
 from uram_sim.planning.planners import make_planner
 from uram_sim.radio.dataset import dataset_dir, load_manifest
 from uram_sim.radio.field import CLIP_DB
+from uram_sim.recon.unet import native_bf16
 
 AGENTS_DIR = Path(__file__).resolve().parents[2] / "agents"
 
