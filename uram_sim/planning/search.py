@@ -43,9 +43,8 @@ class Surrogate:
         (CMA-ES evaluates a few hundred paths per decision).
         """
         u = np.array(uncertainty, dtype=float).reshape(len(grid.layer_heights_m), *grid.shape)
-        x0, y0 = grid.origin_m
-        xs = x0 + (np.arange(grid.shape[1]) + 0.5) * grid.cell_m
-        ys = y0 + (np.arange(grid.shape[0]) + 0.5) * grid.cell_m
+        x, y = grid.cell_centers()
+        xs, ys = x[0], y[:, 0]
         zs = np.asarray(grid.layer_heights_m, dtype=float)
         reach, two_l2 = 3 * self.length_m, 2 * self.length_m**2
         for px, py, pz in _densify(path, self.spacing_m):

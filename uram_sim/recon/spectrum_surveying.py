@@ -311,17 +311,13 @@ def train_spectrum_surveying(
 
 @torch.no_grad()
 def _validation_rmse(net: SpectrumSurveyingNet, val: Any, tcfg: Any, grid: Any, heights: torch.Tensor) -> float:
-    """RMSE of the mean on the validation maps, half at 2 % i.i.d. and half through a 1 km
-    flight, with the same masks every epoch (the UNet's validation settings)."""
-    from uram_sim.recon.train import VALIDATION_FLIGHT_KM, VALIDATION_KEEP, make_inputs
+    """RMSE of the mean on the UNet trainer's validation minibatch."""
+    from uram_sim.recon.train import masked_rmse, validation_inputs
 
     net.eval()
-    rng = np.random.default_rng(12345)
-    x, target, valid = make_inputs(
-        val, np.arange(len(val.target)), VALIDATION_KEEP, tcfg, grid, rng, flight_km=VALIDATION_FLIGHT_KM
-    )
+    x, target, valid = validation_inputs(val, tcfg, grid)
     mean, _ = net(ss_inputs(x, heights))
-    return float((((mean.clamp(0, 1) - target) ** 2 * valid).sum() / valid.sum()).sqrt())
+    return masked_rmse(mean.clamp(0, 1), target, valid)
 
 
 def save_spectrum_surveying(net: SpectrumSurveyingNet, path: str | Path, stats: dict[str, Any] | None = None) -> None:

@@ -303,17 +303,25 @@ def train_bayes_unet(cfg: TrainConfig, resume: bool = True, progress: bool = Tru
     return stats
 
 
+def validation_inputs(val: MapSet, cfg: TrainConfig, grid: Any) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The validation minibatch at the offline benchmark's headline settings, whatever the
+    curriculum's rate: half the maps at 2 % i.i.d., half through a 1 km flight, with the
+    same masks every epoch (a fixed seed)."""
+    rng = np.random.default_rng(12345)
+    return make_inputs(val, np.arange(len(val.target)), VALIDATION_KEEP, cfg, grid, rng, flight_km=VALIDATION_FLIGHT_KM)
+
+
+def masked_rmse(mean: torch.Tensor, target: torch.Tensor, valid: torch.Tensor) -> float:
+    """RMSE over the valid cells."""
+    return float((((mean - target) ** 2 * valid).sum() / valid.sum()).sqrt())
+
+
 @torch.no_grad()
 def _validate(model: BayesianUNet, val: MapSet, cfg: TrainConfig, grid: Any) -> dict[str, float]:
-    """The offline benchmark's headline settings, whatever the curriculum's rate: half the
-    maps at 2 % i.i.d., half through a 1 km flight (the same masks every epoch)."""
     model.eval()
-    rng = np.random.default_rng(12345)
-    idx = np.arange(len(val.target))
-    x, target, valid = make_inputs(val, idx, VALIDATION_KEEP, cfg, grid, rng, flight_km=VALIDATION_FLIGHT_KM)
+    x, target, valid = validation_inputs(val, cfg, grid)
     mean, logvar = model(x)
-    err = ((mean - target) ** 2 * valid).sum() / valid.sum()
-    return {"val_nll": float(gaussian_nll(mean, logvar, target, valid)), "val_rmse": float(err.sqrt())}
+    return {"val_nll": float(gaussian_nll(mean, logvar, target, valid)), "val_rmse": masked_rmse(mean, target, valid)}
 
 
 def _config_doc(cfg: TrainConfig) -> dict[str, Any]:
