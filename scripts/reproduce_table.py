@@ -1,10 +1,12 @@
-"""Regenerate the README's closed-loop table: run (or resume) `uram-sim bench closed-loop`
-with the given settings, then replace the block between the README's table markers with
-the resulting table and the command that made it.
+"""Regenerate a closed-loop table of the README: run (or resume) `uram-sim bench
+closed-loop` with the given settings, then replace the block between the README's table
+markers with the resulting table and the command that made it.
 
     .venv/bin/python scripts/reproduce_table.py --scenes 35 --tx-per-scene 1
 
-Every argument is passed to `uram-sim bench closed-loop` as it is.
+Every argument is passed to `uram-sim bench closed-loop` as it is, except
+``--readme-block NAME``: the README block to replace, between ``<!-- closed-loop-table-NAME -->``
+and ``<!-- /closed-loop-table-NAME -->`` (default: the main table, ``<!-- closed-loop-table -->``).
 """
 
 from __future__ import annotations
@@ -17,10 +19,31 @@ from uram_sim.cli import main as cli_main
 from uram_sim.fileio import atomic_write_text
 
 ROOT = Path(__file__).resolve().parents[1]
-BEGIN, END = "<!-- closed-loop-table -->", "<!-- /closed-loop-table -->"
+
+
+def markers(block: str | None) -> tuple[str, str]:
+    """The README's begin and end markers of a table block."""
+    name = "closed-loop-table" + (f"-{block}" if block else "")
+    return f"<!-- {name} -->", f"<!-- /{name} -->"
 
 
 def main(argv: list[str]) -> int:
+    argv = list(argv)
+    block = None
+    if "--readme-block" in argv:
+        i = argv.index("--readme-block")
+        if i + 1 >= len(argv):
+            print("--readme-block needs a name, e.g. --readme-block grid", file=sys.stderr)
+            return 2
+        block = argv[i + 1]
+        del argv[i : i + 2]
+    begin, end = markers(block)
+    readme = ROOT / "README.md"
+    text = readme.read_text(encoding="utf-8")
+    if begin not in text or end not in text:
+        # checked before the run, so hours of episodes are not flown for nothing
+        print(f"README.md has no {begin} … {end} block to replace; add the two markers first", file=sys.stderr)
+        return 2
     out_dir = "bench-closed-loop"
     if "--out-dir" in argv:
         out_dir = argv[argv.index("--out-dir") + 1]
@@ -31,15 +54,13 @@ def main(argv: list[str]) -> int:
     body = table.split("\n", 1)[1].strip()  # without the report's own heading
     body = body.replace("\n## ", "\n### ")  # its sections sit under the README's section
     command = shlex.join([".venv/bin/uram-sim", "bench", "closed-loop", *argv])
-    block = f"{BEGIN}\nMade with `{command}` (`scripts/reproduce_table.py` passes its arguments on).\n\n{body}\n{END}"
-    readme = ROOT / "README.md"
-    text = readme.read_text(encoding="utf-8")
-    if BEGIN not in text or END not in text:
-        print(f"README.md has no {BEGIN} … {END} block to replace", file=sys.stderr)
-        return 2
-    head, rest = text.split(BEGIN, 1)
-    tail = rest.split(END, 1)[1]
-    atomic_write_text(readme, head + block + tail)
+    new_block = (
+        f"{begin}\nMade with `{command}` (`scripts/reproduce_table.py` passes its arguments on).\n\n{body}\n{end}"
+    )
+    text = readme.read_text(encoding="utf-8")  # again: it may have been edited during the run
+    head, rest = text.split(begin, 1)
+    tail = rest.split(end, 1)[1]
+    atomic_write_text(readme, head + new_block + tail)
     print(f"updated {readme}")
     return 0
 
