@@ -87,6 +87,11 @@ def test_closed_loop_writes_the_reports_and_resumes(tmp_path, monkeypatch):
     monkeypatch.setattr(closed_loop, "scene_config", lambda camera: SceneConfig(timestep_s=0.001, camera=camera))
     with pytest.raises(ValueError, match="holds episodes flown with other scene"):
         run_closed_loop(cfg, progress=False)
+    monkeypatch.undo()
+    # nor episodes whose randomness was drawn another way
+    monkeypatch.setattr(closed_loop, "EPISODE_RNG_VERSION", 1)
+    with pytest.raises(ValueError, match="holds episodes flown with other episode_rng_version"):
+        run_closed_loop(cfg, progress=False)
 
 
 def test_closed_loop_in_a_process_pool_matches_one_process(tmp_path):

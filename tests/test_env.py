@@ -47,6 +47,27 @@ def test_the_same_seed_gives_the_same_episode():
     assert len(a) != len(c) or not all(np.allclose(x, y) for x, y in zip(a, c, strict=True))
 
 
+def test_reset_reseeds_a_stochastic_reconstructor_from_the_episode_seed():
+    from uram_sim.recon import register_reconstructor
+    from uram_sim.recon.baselines import IDWReconstructor
+
+    seeds = []
+
+    @register_reconstructor("test-seeded-idw")
+    class SeededIDW(IDWReconstructor):
+        def seed(self, seed: int) -> None:
+            seeds.append(seed)
+
+    env = RadioMappingEnv(_config(reconstructor="test-seeded-idw", flight_mode="kinematic"))
+    start = [env.reset(seed=s)[0]["agent"].copy() for s in (5, 5, 6)]
+    assert seeds[0] == seeds[1] != seeds[2]
+    # the reconstructor's seed is not drawn from the episode's generator: the start is as without it
+    plain = RadioMappingEnv(_config(flight_mode="kinematic"))
+    assert np.allclose(plain.reset(seed=5)[0]["agent"], start[0])
+    env.close()
+    plain.close()
+
+
 def test_observation_layout_and_masking():
     env = RadioMappingEnv(_config())
     obs, info = env.reset(seed=1)

@@ -176,6 +176,26 @@ def test_bf16_prediction_matches_float32_and_precision_is_checked(tmp_path):
         make_reconstructor("bayes_unet", precision="fp16")
 
 
+def test_mc_dropout_draws_from_the_reconstructors_own_seeded_generator(fixture_maps):
+    rec = make_reconstructor("bayes_unet", samples=4)  # the shipped model, which has four layers
+    target, valid = (np.tile(a[0], (2, 1, 1)) for a in (fixture_maps.target, fixture_maps.valid))
+    obs = _observation(target, valid, 0.05)
+    rec.seed(3)
+    first = rec.reconstruct(obs)
+    torch.manual_seed(123)
+    global_state = torch.get_rng_state()
+    torch.rand(1000)  # what other work in the process draws must not matter
+    rec.seed(3)
+    again = rec.reconstruct(obs)
+    rec.seed(4)
+    other = rec.reconstruct(obs)
+    assert np.array_equal(first.mean, again.mean) and np.array_equal(first.epistemic_var, again.epistemic_var)
+    assert not np.array_equal(first.mean, other.mean)
+    torch.set_rng_state(global_state)
+    rec.reconstruct(obs)
+    assert torch.equal(torch.get_rng_state(), global_state)  # nor does it draw from torch's
+
+
 @pytest.mark.parametrize("layout", [torch.contiguous_format, torch.channels_last])
 def test_fast_dropout_drops_its_rate_independently_and_keeps_the_expectation(layout):
     torch.manual_seed(0)

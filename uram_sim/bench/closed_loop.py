@@ -43,6 +43,7 @@ from uram_sim.radio.field import CLIP_DB
 from uram_sim.recon.unet import native_bf16
 
 AGENTS_DIR = Path(__file__).resolve().parents[2] / "agents"
+EPISODE_RNG_VERSION = 2  # see the store stamp in :func:`run_closed_loop`
 
 DISPLAY = {
     "ppo": "Proposed (PPO)",
@@ -261,6 +262,10 @@ def run_closed_loop(cfg: ClosedLoopConfig, progress: bool = True) -> dict[str, A
         "agents_sha256": agents_digest(),
         # the Bayesian UNet runs in bfloat16 where the CPU has it in hardware
         "native_bf16": native_bf16(),
+        # 2: the reconstructor is reseeded from the episode's seed at reset; under 1 the MC
+        # dropout drew from the worker's global generator, so an episode's result depended on
+        # the episodes that worker had flown before it
+        "episode_rng_version": EPISODE_RNG_VERSION,
     }
     _check_stamp(out, stamp, has_rows=bool(done))
     doc = asdict(cfg) | {"env": asdict(env), "stamp": stamp}

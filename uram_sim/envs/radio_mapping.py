@@ -30,6 +30,9 @@ from uram_sim.sim.camera import make_depth_camera
 from uram_sim.sim.flight import DroneSim, Outcome, TrackerConfig, Trajectory
 from uram_sim.sim.scene import DepthCameraConfig, SceneConfig, compile_scene
 
+# the SeedSequence key that separates the reconstructor's seed from the episode's own draws
+RECONSTRUCTOR_STREAM = 0x7EC0
+
 
 @dataclass(frozen=True)
 class RadioMappingConfig:
@@ -198,6 +201,15 @@ class RadioMappingEnv(gym.Env):
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[dict, dict]:
         super().reset(seed=seed)
         rng = self.np_random
+        reseed = getattr(self.reconstructor, "seed", None)
+        if callable(reseed):
+            # from the episode's seed without drawing from ``rng``, so the episode's other draws
+            # (start, scanner noise, candidates) stay what they were; unseeded resets draw one
+            reseed(
+                int(np.random.SeedSequence([seed, RECONSTRUCTOR_STREAM]).generate_state(1)[0])
+                if seed is not None
+                else int(rng.integers(2**31 - 1))
+            )
         options = options or {}
         episode_id = options.get("episode")
         if episode_id is not None:

@@ -45,6 +45,8 @@ class BayesUNetReconstructor:
         threads: Torch CPU threads (``None``: leave torch's setting, which the caller owns).
         precision: ``"fp32"``, ``"bf16"`` (the convolutions in bfloat16), or ``"auto"``:
             bfloat16 where the CPU has it in hardware (:func:`~uram_sim.recon.unet.native_bf16`).
+        seed: Seed of the MC-dropout masks; :meth:`seed` restarts them (the environment does
+            so at every reset, from the episode's seed).
     """
 
     name = "bayes_unet"
@@ -55,6 +57,7 @@ class BayesUNetReconstructor:
         samples: int | None = None,
         threads: int | None = None,
         precision: str = "auto",
+        seed: int = 0,
     ) -> None:
         if precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
@@ -64,10 +67,18 @@ class BayesUNetReconstructor:
         self.model, record = load_model(model_path)
         self.eta = float(record["eta"])
         self.samples = int(samples or record.get("samples", 10))
+        # its own generator: with torch's global one an episode's masks depended on what the
+        # process had drawn before (other episodes in the same benchmark worker)
+        self.generator = torch.Generator()
+        self.seed(seed)
+
+    def seed(self, seed: int) -> None:
+        """Restart the MC-dropout masks from ``seed``."""
+        self.generator.manual_seed(int(seed))
 
     def reconstruct(self, observation: Observation) -> Belief:
         x = torch.from_numpy(observation.network_input())
-        mean, epistemic, aleatoric = self.model.predict(x, self.samples, bf16=self.bf16)
+        mean, epistemic, aleatoric = self.model.predict(x, self.samples, bf16=self.bf16, generator=self.generator)
         return Belief(
             mean.numpy().astype(np.float32),
             epistemic.numpy().astype(np.float32),

@@ -24,7 +24,12 @@ from uram_sim.registry import Registry
 
 @runtime_checkable
 class Reconstructor(Protocol):
-    """Turns an :class:`Observation` into a :class:`Belief` on the same grid."""
+    """Turns an :class:`Observation` into a :class:`Belief` on the same grid.
+
+    A reconstructor that draws random numbers (MC dropout, for one) should own its
+    generator and may offer ``seed(seed: int) -> None``: the environment calls it at every
+    reset, so an episode's belief depends only on the episode's seed.
+    """
 
     name: str
 

@@ -101,20 +101,20 @@ class SparseFill(nn.Module):
         return torch.stack([fill, d], dim=2).permute(0, 3, 2, 1, 4, 5).reshape(b, -1, h, w)
 
 
-def _dropout(x: torch.Tensor, p: float) -> torch.Tensor:
+def _dropout(x: torch.Tensor, p: float, generator: torch.Generator | None = None) -> torch.Tensor:
     """Inverted dropout at rate ``p`` (quantised to 1/65536), about twice as fast on CPU as
     ``F.dropout``, whose per-element Bernoulli draws were a fifth of an S = 10 prediction.
 
-    Each 64-bit draw of the generator gives four 16-bit uniforms, laid out in ``x``'s own
-    memory order (channels-last included) so the masking is one streaming pass.
+    Each 64-bit draw of ``generator`` (torch's default one if ``None``) gives four 16-bit
+    uniforms, laid out in ``x``'s own memory order (channels-last included) so the masking is
+    one streaming pass.
     """
-    dense = x.is_contiguous() or x.is_contiguous(memory_format=torch.channels_last)
-    if not dense:
-        return F.dropout(x, p, training=True)
+    if not (x.is_contiguous() or x.is_contiguous(memory_format=torch.channels_last)):
+        x = x.contiguous()
     n = x.numel()
     bits = torch.empty((n + 3) // 4, dtype=torch.int64, device=x.device)
     # the full 64-bit range: a bare ``random_()`` stops at 2^63 - 1, whose top 16 bits are never negative
-    bits = bits.random_(-(2**63), None).view(torch.int16)[:n]
+    bits = bits.random_(-(2**63), None, generator=generator).view(torch.int16)[:n]
     keep = torch.as_strided(bits, x.shape, x.stride()) >= round(p * 65536) - 32768
     return torch.where(keep, x * (1.0 / (1.0 - p)), 0.0)
 
@@ -126,11 +126,12 @@ class MCDropout(nn.Module):
         super().__init__()
         self.p = p
         self.mc = False
+        self.generator: torch.Generator | None = None  # None: torch's default generator
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if self.p <= 0 or not (self.training or self.mc):
             return x
-        return _dropout(x, self.p)
+        return _dropout(x, self.p, self.generator)
 
 
 def _block(c_in: int, c_out: int, p: float, convs: int = 1) -> nn.Sequential:
@@ -181,17 +182,20 @@ class BayesianUNet(nn.Module):
         logvar = self.logvar_head(h).clamp(*LOGVAR_RANGE)
         return mean, logvar
 
-    def set_mc(self, on: bool) -> None:
-        """Keep dropout on at inference (MC dropout)."""
+    def set_mc(self, on: bool, generator: torch.Generator | None = None) -> None:
+        """Keep dropout on at inference (MC dropout), drawing its masks from ``generator``."""
         for m in self.modules():
             if isinstance(m, MCDropout):
-                m.mc = on
+                m.mc, m.generator = on, generator
 
     @torch.no_grad()
     def predict(
-        self, x: torch.Tensor, samples: int = 10, bf16: bool = False
+        self, x: torch.Tensor, samples: int = 10, bf16: bool = False, generator: torch.Generator | None = None
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """MC-dropout prediction for ``x`` ``(C, H, W)``: mean, epistemic and aleatoric variance ``(L, H, W)``.
+
+        The dropout masks come from ``generator`` (torch's default generator if ``None``), so a
+        caller that owns one gets the same prediction for the same input and generator state.
 
         The ``samples`` stochastic passes run as one batch, in channels-last layout (about half
         the time of the default layout for these small maps on CPU). With ``bf16`` the
@@ -200,7 +204,7 @@ class BayesianUNet(nn.Module):
         """
         was_training = self.training
         self.eval()
-        self.set_mc(True)
+        self.set_mc(True, generator)
         try:
             # the fills are deterministic: computed once, then the S passes share them
             inputs = self._with_fill(x.unsqueeze(0))
