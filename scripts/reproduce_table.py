@@ -11,6 +11,7 @@ and ``<!-- /closed-loop-table-NAME -->`` (default: the main table, ``<!-- closed
 
 from __future__ import annotations
 
+import argparse
 import shlex
 import sys
 from pathlib import Path
@@ -28,15 +29,13 @@ def markers(block: str | None) -> tuple[str, str]:
 
 
 def main(argv: list[str]) -> int:
-    argv = list(argv)
-    block = None
-    if "--readme-block" in argv:
-        i = argv.index("--readme-block")
-        if i + 1 >= len(argv):
-            print("--readme-block needs a name, e.g. --readme-block grid", file=sys.stderr)
-            return 2
-        block = argv[i + 1]
-        del argv[i : i + 2]
+    own = argparse.ArgumentParser(add_help=False)
+    own.add_argument("--readme-block", default=None)
+    ns, argv = own.parse_known_args(argv)  # the rest goes to the benchmark as it is
+    block = ns.readme_block
+    store = argparse.ArgumentParser(add_help=False)
+    store.add_argument("--out-dir", default="bench-closed-loop")
+    out_dir = store.parse_known_args(argv)[0].out_dir
     begin, end = markers(block)
     readme = ROOT / "README.md"
     text = readme.read_text(encoding="utf-8")
@@ -44,9 +43,6 @@ def main(argv: list[str]) -> int:
         # checked before the run, so hours of episodes are not flown for nothing
         print(f"README.md has no {begin} … {end} block to replace; add the two markers first", file=sys.stderr)
         return 2
-    out_dir = "bench-closed-loop"
-    if "--out-dir" in argv:
-        out_dir = argv[argv.index("--out-dir") + 1]
     status = cli_main(["bench", "closed-loop", *argv])
     if status != 0:
         return status

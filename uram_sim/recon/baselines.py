@@ -18,7 +18,8 @@ PRIOR_MEAN = 0.5
 PRIOR_VAR = 1.0 / 12.0  # a uniform value on [0, 1]
 
 
-def _cell_points(obs: Observation) -> np.ndarray:
+def cell_points(obs: Observation) -> np.ndarray:
+    """``(layers·H·W, 3)`` cell-centre positions [m] of every grid cell, in the belief's ravel order."""
     g = obs.grid
     x, y = g.cell_centers()
     layers = len(g.layer_heights_m)
@@ -61,7 +62,7 @@ class IDWReconstructor:
         pts, values, _ = observation.samples()
         if len(values) == 0:
             return _prior(observation)
-        targets = _cell_points(observation)
+        targets = cell_points(observation)
         k = min(self.neighbours, len(values))
         dist, idx = cKDTree(pts).query(targets, k=k)
         dist, idx = dist.reshape(len(targets), k), idx.reshape(len(targets), k)
@@ -133,7 +134,7 @@ class GPReconstructor:
                 opt.step()
             model.eval()
             likelihood.eval()
-            targets = torch.as_tensor(_cell_points(observation) / scale, dtype=torch.float64)
+            targets = torch.as_tensor(cell_points(observation) / scale, dtype=torch.float64)
             with torch.no_grad():
                 post = model(targets)
                 mean, var = post.mean.numpy(), post.variance.clamp_min(0).numpy()
