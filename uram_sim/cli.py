@@ -308,6 +308,7 @@ def cmd_bench_radio(args: argparse.Namespace) -> None:
 
 
 def cmd_train_recon(args: argparse.Namespace) -> None:
+    from uram_sim.recon.free_space import FreeSpaceConfig
     from uram_sim.recon.train import TrainConfig, train_bayes_unet
     from uram_sim.recon.unet import UNetConfig
 
@@ -324,6 +325,7 @@ def cmd_train_recon(args: argparse.Namespace) -> None:
             width=args.width,
             fill_sigmas=() if args.no_fill else UNetConfig.fill_sigmas,
             convs_per_stage=args.convs_per_stage,
+            free_space=FreeSpaceConfig() if args.free_space else None,
         ),
         threads=args.threads,
         seed=args.seed,
@@ -640,6 +642,11 @@ def build_parser() -> argparse.ArgumentParser:
     trec.add_argument("--no-augment", action="store_true", help="no random rotations / mirrors of the maps")
     trec.add_argument(
         "--no-fill", action="store_true", help="no normalised-convolution front end (the paper's plain inputs)"
+    )
+    trec.add_argument(
+        "--free-space",
+        action="store_true",
+        help="locate the transmitter from the samples and feed its free-space gain and line of sight to the network",
     )
     trec.add_argument("--convs-per-stage", type=int, default=1, help="3 × 3 convolutions per UNet stage (the paper: 1)")
     trec.add_argument("--threads", type=int, default=2, help="torch CPU threads")

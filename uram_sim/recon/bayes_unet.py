@@ -8,6 +8,7 @@ import numpy as np
 import torch
 
 from uram_sim.recon.belief import Belief, Observation
+from uram_sim.recon.free_space import FreeSpaceConfig
 from uram_sim.recon.registry import register_reconstructor
 from uram_sim.recon.unet import BayesianUNet, UNetConfig, native_bf16
 
@@ -28,6 +29,9 @@ def load_model(path: str | Path) -> tuple[BayesianUNet, dict]:
     # models saved before these options existed: plain inputs, one conv per stage
     doc = {"fill_sigmas": (), "convs_per_stage": 1, **cfg}
     doc |= {"multipliers": tuple(doc["multipliers"]), "fill_sigmas": tuple(doc["fill_sigmas"])}
+    if doc.get("free_space") is not None:
+        prior = {k: tuple(v) if isinstance(v, list) else v for k, v in doc["free_space"].items()}
+        doc["free_space"] = FreeSpaceConfig(**prior)
     model = BayesianUNet(UNetConfig(**doc))
     model.load_state_dict(record["state_dict"])
     model.to(memory_format=torch.channels_last)

@@ -54,10 +54,16 @@ def available_reconstructors() -> list[str]:
     return RECONSTRUCTORS.available()
 
 
-def make_reconstructor(name: str, **kwargs: Any) -> Reconstructor:
-    """The reconstructor registered as ``name``, built with ``kwargs``.
+def make_reconstructor(spec: str, **kwargs: Any) -> Reconstructor:
+    """The reconstructor a spec names, built with ``kwargs``.
+
+    ``spec`` is a registered name, or ``name@path`` for that reconstructor with other weights
+    (``model_path=path``), such as a fresh training run set beside the shipped one.
 
     Raises:
         KeyError: no such name; the message lists the registered ones.
     """
+    name, _, model_path = spec.partition("@")
+    if model_path:
+        kwargs = {"model_path": model_path, **kwargs}
     return RECONSTRUCTORS.make(name, **kwargs)

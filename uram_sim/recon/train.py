@@ -17,7 +17,7 @@ import csv
 import json
 import math
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -91,12 +91,15 @@ class TrainConfig:
 
 @dataclass
 class MapSet:
-    """Training maps in memory: targets and valid cells ``(N, L, H, W)``, heights ``(N, H, W)``."""
+    """Training maps in memory: targets and valid cells ``(N, L, H, W)``, heights ``(N, H, W)``,
+    and each map's transmitter ``(N, 3)`` [m] in the map's frame (the grid's south-west corner
+    at the ground is the origin; networks never see it, diagnostics do)."""
 
     target: np.ndarray
     valid: np.ndarray
     height: np.ndarray
     scene: list[str]
+    transmitter_m: np.ndarray
 
 
 def load_maps(
@@ -106,7 +109,8 @@ def load_maps(
     folder = dataset_dir(dataset)
     manifest = load_manifest(folder)
     grid = grid_from_doc(manifest["grid"])
-    targets, valids, heights, ids = [], [], [], []
+    targets, valids, heights, ids, txs = [], [], [], [], []
+    origin = np.array([*grid.origin_m, 0.0])
     for s in manifest["scenes"]:
         if s["split"] not in splits or not s.get("sha256") or (scenes is not None and s["id"] not in scenes):
             continue
@@ -119,9 +123,10 @@ def load_maps(
             valids.append(valid)
             heights.append(height)
             ids.append(s["id"])
+            txs.append(fields.tx_positions_m[t] - origin)
     if not targets:
         raise ValueError(f"dataset {dataset!r} has no built fields in {splits}; build it with `uram-sim dataset build`")
-    return MapSet(np.stack(targets), np.stack(valids), np.stack(heights), ids), grid
+    return MapSet(np.stack(targets), np.stack(valids), np.stack(heights), ids, np.stack(txs)), grid
 
 
 def _symmetry(a: np.ndarray, k: int, flip: bool) -> np.ndarray:
@@ -191,7 +196,11 @@ def split_validation(maps: MapSet, fraction: float, seed: int) -> tuple[MapSet, 
 
 def _subset(maps: MapSet, keep: np.ndarray) -> MapSet:
     return MapSet(
-        maps.target[keep], maps.valid[keep], maps.height[keep], [s for s, k in zip(maps.scene, keep, strict=True) if k]
+        maps.target[keep],
+        maps.valid[keep],
+        maps.height[keep],
+        [s for s, k in zip(maps.scene, keep, strict=True) if k],
+        maps.transmitter_m[keep],
     )
 
 
@@ -234,6 +243,7 @@ def train_bayes_unet(cfg: TrainConfig, resume: bool = True, progress: bool = Tru
     maps, grid = load_maps(cfg.dataset)
     if maps.target.shape[1] != cfg.unet.layers:
         raise ValueError(f"the dataset has {maps.target.shape[1]} layers, UNetConfig.layers is {cfg.unet.layers}")
+    cfg = with_dataset_geometry(cfg, grid)
     train, val = split_validation(maps, cfg.val_fraction, cfg.seed)
     model = BayesianUNet(cfg.unet).to(memory_format=torch.channels_last)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.learning_rate)
@@ -301,6 +311,21 @@ def train_bayes_unet(cfg: TrainConfig, resume: bool = True, progress: bool = Tru
         stats | {"train_maps": len(train.target), "val_maps": len(val.target), "epochs": cfg.epochs},
     )
     return stats
+
+
+def with_dataset_geometry(cfg: TrainConfig, grid: Any) -> TrainConfig:
+    """``cfg`` with the free-space prior (if any) set to the dataset's cells, layers and carrier."""
+    prior = cfg.unet.free_space
+    if prior is None:
+        return cfg
+    frequency = load_manifest(dataset_dir(cfg.dataset))["config"]["radio"]["frequency_hz"]
+    prior = replace(
+        prior,
+        cell_m=float(grid.cell_m),
+        layer_heights_m=tuple(map(float, grid.layer_heights_m)),
+        frequency_hz=float(frequency),
+    )
+    return replace(cfg, unet=replace(cfg.unet, free_space=prior))
 
 
 def validation_inputs(val: MapSet, cfg: TrainConfig, grid: Any) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

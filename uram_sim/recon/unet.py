@@ -24,6 +24,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from uram_sim.recon.belief import HEIGHT_SCALE_M
+from uram_sim.recon.free_space import CLIP_DB, FreeSpaceConfig, FreeSpaceMaps, free_space_maps, locate_transmitter
+
 LOGVAR_RANGE = (-12.0, 2.0)  # σ² of a normalised value: from ~6e-6 to ~7
 
 
@@ -44,6 +47,10 @@ class UNetConfig:
             its own) did not help: after 60 epochs on 68 scenes it scored 0.0936 RMSE at 2 %
             i.i.d. on 12 test fields against 0.0767 for this configuration (200 epochs), and
             its uncertainty ranked errors far worse (Spearman 0.18 against 0.60).
+        free_space: With settings, the free-space prior (:mod:`uram_sim.recon.free_space`): the
+            transmitter is located from the samples; its free-space gain, line of sight and
+            knife-edge loss through the observed height map become ``3·layers`` more input
+            channels.
         convs_per_stage: 3 × 3 convolutions (each with ReLU) per stage before its dropout; the
             paper's stages have one. Two scored a validation RMSE of 0.0867 against 0.0870 as
             the mean of S = 10 passes (0.0990 against 0.1058 with dropout off) on the same
@@ -57,6 +64,7 @@ class UNetConfig:
     dropout: float = 0.1
     fill_sigmas: tuple[float, ...] = (1.5, 4.0, 10.0)
     convs_per_stage: int = 1
+    free_space: FreeSpaceConfig | None = None
 
 
 class SparseFill(nn.Module):
@@ -150,6 +158,7 @@ class BayesianUNet(nn.Module):
         widths = [cfg.width * m for m in cfg.multipliers]
         self.fill = SparseFill(cfg.layers, cfg.fill_sigmas) if cfg.fill_sigmas else None
         extra = self.fill.out_channels if self.fill is not None else 0
+        extra += 3 * cfg.layers if cfg.free_space is not None else 0
         n = cfg.convs_per_stage
         self.stem = _block(2 * cfg.layers + 2 + extra, widths[0], cfg.dropout, n)
         self.down = nn.ModuleList(_block(widths[i], widths[i + 1], cfg.dropout, n) for i in range(4))
@@ -163,11 +172,37 @@ class BayesianUNet(nn.Module):
         return self._body(self._with_fill(x))
 
     def _with_fill(self, x: torch.Tensor) -> torch.Tensor:
-        """The observation channels and, with the front end, their fills."""
-        if self.fill is None:
-            return x
+        """The observation channels and, with the front ends, the free-space prior and the fills."""
         layers = self.config.layers
-        return torch.cat([x, self.fill(x[:, :layers], x[:, layers : 2 * layers])], dim=1)
+        radio, mask = x[:, :layers], x[:, layers : 2 * layers]
+        parts = [x]
+        if self.config.free_space is not None:
+            prior = self.free_space_prior(x)
+            # the gain in 10 dB steps about 70 dB of loss and the knife edge in 20 dB steps, so
+            # both spread over about one unit as the other inputs do; in the normalised unit the
+            # free-space gain only moves from 0.60 to 0.41 between 10 and 280 m
+            parts += [
+                (prior.gain * CLIP_DB - (CLIP_DB - 70.0)) / 10.0,
+                prior.visible,
+                prior.knife_edge * (CLIP_DB / 20.0),
+            ]
+        if self.fill is not None:
+            parts.append(self.fill(radio, mask))
+        return torch.cat(parts, dim=1) if len(parts) > 1 else x
+
+    @torch.no_grad()
+    def free_space_prior(self, x: torch.Tensor) -> FreeSpaceMaps:
+        """Per map of ``x``, the free-space prior ``(B, L, H, W)`` each from the transmitter
+        position its samples point to."""
+        cfg, layers = self.config.free_space, self.config.layers
+        assert cfg is not None
+        maps = []
+        for b in range(x.shape[0]):
+            height = x[b, 2 * layers].float() * HEIGHT_SCALE_M * (x[b, 2 * layers + 1] > 0)
+            radio, mask = x[b, :layers].float(), x[b, layers : 2 * layers]
+            tx = locate_transmitter(radio, mask, height, cfg)
+            maps.append(free_space_maps(tx, height, tuple(radio.shape), cfg))
+        return FreeSpaceMaps(*(torch.stack(group).to(x.dtype) for group in zip(*maps, strict=True)))
 
     def _body(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         skips = [self.stem(x)]
