@@ -162,3 +162,24 @@ def test_field_test_script_compares_the_tour_with_a_lawnmower_from_the_same_star
         # the same initial flight: identical until the refinement starts
         assert tour["rmse_per_step"][: k + 1] == mower["rmse_per_step"][: k + 1]
         assert tour["distance_m"] == pytest.approx(110.0) and mower["distance_m"] == pytest.approx(110.0)
+
+
+def test_a_store_flown_with_weights_named_by_a_spec_refuses_other_weights_at_that_path(tmp_path):
+    from uram_sim.recon.train import TrainConfig, train_bayes_unet
+    from uram_sim.recon.unet import UNetConfig
+
+    agent = tmp_path / "agent"
+    train = TrainConfig(
+        dataset="fixture", out_dir=str(agent), epochs=1, batch_size=4, unet=UNetConfig(layers=2, width=8)
+    )
+    train_bayes_unet(train, progress=False)
+    spec = f"bayes_unet@{agent / 'model.pt'}"
+    cfg = _bench(tmp_path, reconstructors=(spec,), planners=("greedy",), budgets_km=(0.1,))
+    summary = run_closed_loop(cfg, progress=False)
+    assert summary["episodes"] == 2 and {c["reconstructor"] for c in summary["cells"]} == {spec}
+    assert run_closed_loop(cfg, progress=False)["episodes"] == 2  # the same weights resume
+    train_bayes_unet(replace(train, epochs=2), progress=False)  # other weights at the same path
+    with pytest.raises(ValueError, match="spec_weights_sha256"):
+        run_closed_loop(cfg, progress=False)
+    with pytest.raises(FileNotFoundError, match="no weights at"):
+        run_closed_loop(replace(cfg, reconstructors=(f"bayes_unet@{tmp_path / 'none.pt'}",)), progress=False)

@@ -66,7 +66,8 @@ class ClosedLoopConfig:
 
     Attributes:
         dataset: Dataset name or folder.
-        reconstructors: Registered reconstructor names (columns of the table).
+        reconstructors: Registered reconstructor names, or ``name@path`` specs for other
+            weights (columns of the table).
         planners: Registered planner names (rows within a budget); the first is the reference
             of the paired comparisons.
         budgets_km: Travel budgets [km].
@@ -230,6 +231,21 @@ def agents_digest(root: Path = AGENTS_DIR) -> str:
     return h.hexdigest()
 
 
+def spec_weights_digest(specs: tuple[str, ...]) -> dict[str, str]:
+    """SHA-256 of the weights each ``name@path`` spec names (see
+    :func:`~uram_sim.recon.registry.make_reconstructor`): weights outside ``agents/`` are
+    not in :func:`agents_digest`, and a store keyed by the spec must notice when they change."""
+    digests = {}
+    for spec in specs:
+        _, _, path = spec.partition("@")
+        if path:
+            p = Path(path)
+            if not p.is_file():
+                raise FileNotFoundError(f"{spec!r}: no weights at {p}; train them or fix the path after '@'")
+            digests[spec] = hashlib.sha256(p.read_bytes()).hexdigest()
+    return digests
+
+
 def _check_stamp(out: Path, stamp: dict[str, Any], has_rows: bool) -> None:
     """Refuse to add to a store whose episodes were flown with other settings or weights."""
     path = out / "config.json"
@@ -267,6 +283,9 @@ def run_closed_loop(cfg: ClosedLoopConfig, progress: bool = True) -> dict[str, A
         # the episodes that worker had flown before it
         "episode_rng_version": EPISODE_RNG_VERSION,
     }
+    if spec_weights := spec_weights_digest(cfg.reconstructors):
+        # only where a spec names weights, so stores flown with registered names keep their stamp
+        stamp["spec_weights_sha256"] = spec_weights
     _check_stamp(out, stamp, has_rows=bool(done))
     doc = asdict(cfg) | {"env": asdict(env), "stamp": stamp}
     atomic_write_text(out / "config.json", json.dumps(doc, indent=1, default=str) + "\n")
