@@ -7,7 +7,7 @@ the shadowed cells. For the position located from noisy i.i.d. samples (2 dB, fu
 geometry): its error, the line-of-sight map's agreement with the true one, and the search's
 time. Writes a Markdown table (atomically) and prints it.
 
-    .venv/bin/python scripts/recon_free_space_prior.py --fields 60 --out docs/bench/free-space-prior.md
+    .venv/bin/python scripts/recon_free_space_prior.py --fields 60 --out docs/bench/free-space-prior/README.md
 """
 
 from __future__ import annotations
@@ -45,11 +45,11 @@ def main() -> None:
         h = torch.from_numpy(height)
         true = free_space_maps(torch.tensor(tx, dtype=torch.float32), h, gain.shape, cfg)
         visible = true.visible.numpy() > 0
-        free_db = true.gain.numpy() * CLIP_DB - CLIP_DB
+        free_db = true.gain_db.numpy()
         los = valid & visible & (gain > -CLIP_DB)
         shadow = valid & ~visible & (gain > -CLIP_DB)
         extra_loss = (free_db - gain)[shadow]
-        knife = (true.knife_edge.numpy() * CLIP_DB)[shadow]
+        knife = true.knife_edge_db.numpy()[shadow]
         truth_rows.append(
             (
                 (valid & visible).sum() / valid.sum(),

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 
+from uram_sim.radio.field import normalize_gain_db
 from uram_sim.recon import make_reconstructor
 from uram_sim.recon.free_space import (
     FreeSpaceConfig,
@@ -37,10 +38,10 @@ def test_line_of_sight_stops_at_a_building_between():
     assert line_of_sight(height, source, points, CFG)[0].tolist() == [False, True, True]
     maps = free_space_maps(source[0], height, (4, 50, 50), CFG)
     assert maps.visible[:, :, :20].all() and not maps.visible[:, :, 30:].any()  # every layer is below the wall
-    assert (maps.knife_edge[:, :, :20] == 0).all()
+    assert (maps.knife_edge_db[:, :, :20] == 0).all()
     # behind the wall the edge costs more the deeper the cell sits in its shadow: more at
     # 10 m than at 20 m, and beyond the 6 dB of a grazing edge
-    behind = maps.knife_edge[:, 25, 40] * 150.0
+    behind = maps.knife_edge_db[:, 25, 40]
     assert behind[0] > behind[1] > 6.0
 
 
@@ -52,9 +53,13 @@ def test_knife_edge_loss_follows_itu_r_p526():
     )  # its large-ν asymptote
 
 
+def _normalised(maps):
+    return torch.from_numpy(normalize_gain_db(maps.gain_db.numpy()))
+
+
 def _free_space_observation(tx, height, keep, noise_db, seed):
     shape = (4, 50, 50)
-    truth = free_space_maps(torch.tensor(tx), height, shape, CFG).gain
+    truth = _normalised(free_space_maps(torch.tensor(tx), height, shape, CFG))
     rng = np.random.default_rng(seed)
     mask = torch.from_numpy(rng.random(shape) < keep)
     noisy = truth + torch.from_numpy(rng.normal(0, noise_db / 150.0, shape)).float()
@@ -67,7 +72,7 @@ def test_a_transmitter_is_located_from_noisy_free_space_samples(tx):
     truth, radio, mask = _free_space_observation(tx, height, keep=0.02, noise_db=2.0, seed=1)
     estimate = locate_transmitter(radio, mask, height, CFG)
     assert float((estimate - torch.tensor(tx)).norm()) < 6.0
-    prior = free_space_maps(estimate, height, (4, 50, 50), CFG).gain
+    prior = _normalised(free_space_maps(estimate, height, (4, 50, 50), CFG))
     assert float((prior - truth).square().mean().sqrt()) < 0.01  # 1.5 dB
 
 

@@ -40,6 +40,7 @@ from uram_sim.parallel import run_tasks
 from uram_sim.planning.planners import make_planner
 from uram_sim.radio.dataset import dataset_dir, load_manifest
 from uram_sim.radio.field import CLIP_DB
+from uram_sim.recon.registry import parse_spec
 from uram_sim.recon.unet import native_bf16
 
 AGENTS_DIR = Path(__file__).resolve().parents[2] / "agents"
@@ -237,7 +238,7 @@ def spec_weights_digest(specs: tuple[str, ...]) -> dict[str, str]:
     not in :func:`agents_digest`, and a store keyed by the spec must notice when they change."""
     digests = {}
     for spec in specs:
-        _, _, path = spec.partition("@")
+        _, path = parse_spec(spec)
         if path:
             p = Path(path)
             if not p.is_file():

@@ -30,8 +30,9 @@ from typing import NamedTuple
 
 import torch
 
+from uram_sim.radio.field import CLIP_DB
+
 SPEED_OF_LIGHT_M_S = 299_792_458.0
-CLIP_DB = 150.0  # the normalised unit's clip (uram_sim.radio.field.CLIP_DB)
 
 
 @dataclass(frozen=True)
@@ -102,19 +103,22 @@ def line_of_sight(
     Returns:
         ``(K, N)`` True where no cell along the path is higher than the path there.
     """
-    rows, cols = height_m.shape
     t = torch.linspace(0.0, 1.0, cfg.march_steps + 2, dtype=points_m.dtype)[1:-1]
-    flat = height_m.reshape(-1)
     src, dst = source_m[:, None, None, :], points_m[None, :, None, :]
 
     def along(k: int) -> torch.Tensor:  # (K, N, T): coordinate k of the points along each path
         return torch.addcmul(src[..., k], dst[..., k] - src[..., k], t)
 
-    c = (along(0) * (1.0 / cfg.cell_m)).long().clamp_(0, cols - 1)
-    r = (along(1) * (1.0 / cfg.cell_m)).long().clamp_(0, rows - 1)
-    # one flat gather (faster than indexing with two index tensors); truncation is floor here,
-    # since every path stays inside the map, where coordinates are not negative
-    return ~(flat[r * cols + c] > along(2)).any(-1)
+    return ~(_height_at(height_m, along(0), along(1), cfg.cell_m) > along(2)).any(-1)
+
+
+def _height_at(height_m: torch.Tensor, x_m: torch.Tensor, y_m: torch.Tensor, cell_m: float) -> torch.Tensor:
+    """Height [m] of the cells under the points ``(x, y)``, clamped to the map's edge cells."""
+    rows, cols = height_m.shape
+    # truncation instead of floor: a negative coordinate clamps to the first cell either way
+    c = (x_m * (1.0 / cell_m)).long().clamp_(0, cols - 1)
+    r = (y_m * (1.0 / cell_m)).long().clamp_(0, rows - 1)
+    return height_m.reshape(-1)[r * cols + c]  # one flat gather: faster than two index tensors
 
 
 def _cell_points(shape: tuple[int, int, int], cfg: FreeSpaceConfig, dtype: torch.dtype) -> torch.Tensor:
@@ -165,11 +169,9 @@ def locate_transmitter(
     coarse = torch.cartesian_prod(xs, ys, zs)
     coarse = coarse[_above_buildings(coarse, heights, cfg)]
     best = coarse[score(coarse, cfg.los_prior[0]).topk(min(8, len(coarse))).indices]
-    step = cfg.cell_m * s / 3
-    dz = torch.tensor([-3.0, -1.5, 0.0, 1.5, 3.0], dtype=dtype)
-    offsets = torch.cartesian_prod(
-        torch.arange(-2, 3, dtype=dtype) * step / 2, torch.arange(-2, 3, dtype=dtype) * step / 2, dz
-    )
+    # ±a third of the coarse spacing around each of the best, in five steps per axis
+    around = torch.arange(-2, 3, dtype=dtype) * (cfg.cell_m * s / 6)
+    offsets = torch.cartesian_prod(around, around, torch.arange(-2, 3, dtype=dtype) * 1.5)
     fine = (best[:, None] + offsets[None]).reshape(-1, 3)
     fine = fine[_above_buildings(fine, heights, cfg) & (fine[:, 2] > 0.5)]
     finalists = fine[score(fine, cfg.los_prior[0]).topk(min(cfg.finalists, len(fine))).indices]
@@ -180,30 +182,28 @@ def locate_transmitter(
 
 def _above_buildings(cands: torch.Tensor, height_m: torch.Tensor, cfg: FreeSpaceConfig) -> torch.Tensor:
     rows, cols = height_m.shape
-    c = (cands[:, 0] / cfg.cell_m).floor().long().clamp(0, cols - 1)
-    r = (cands[:, 1] / cfg.cell_m).floor().long().clamp(0, rows - 1)
     inside = (
         (cands[:, 0] >= 0)
         & (cands[:, 0] <= cols * cfg.cell_m)
         & (cands[:, 1] >= 0)
         & (cands[:, 1] <= rows * cfg.cell_m)
     )
-    return inside & (cands[:, 2] > height_m[r, c] + 0.5)
+    return inside & (cands[:, 2] > _height_at(height_m, cands[:, 0], cands[:, 1], cfg.cell_m) + 0.5)
 
 
 class FreeSpaceMaps(NamedTuple):
     """What the prior predicts on every cell ``(L, H, W)`` from one transmitter position.
 
     Attributes:
-        gain: Free-space gain in the normalised unit.
+        gain_db: Free-space gain [dB].
         visible: 1 where the straight path clears the height map, else 0.
-        knife_edge: Loss of the most obstructing building edge on the straight path, as a
-            single knife edge (ITU-R P.526), in the normalised unit (dB / 150); 0 with clearance.
+        knife_edge_db: Loss of the most obstructing building edge on the straight path, as a
+            single knife edge (ITU-R P.526) [dB]; 0 with clearance.
     """
 
-    gain: torch.Tensor
+    gain_db: torch.Tensor
     visible: torch.Tensor
-    knife_edge: torch.Tensor
+    knife_edge_db: torch.Tensor
 
 
 def knife_edge_loss_db(nu: torch.Tensor) -> torch.Tensor:
@@ -216,7 +216,7 @@ def free_space_maps(
     tx_m: torch.Tensor, height_m: torch.Tensor, shape: tuple[int, int, int], cfg: FreeSpaceConfig
 ) -> FreeSpaceMaps:
     """Free-space gain, line of sight and knife-edge loss of every cell seen from ``tx_m``."""
-    layers, rows, cols = shape
+    layers = shape[0]
     points = _cell_points(shape, cfg, torch.float32)
     distance = (points - tx_m).norm(dim=-1).clamp_min(1.0)
     gain = free_space_gain_db(distance, cfg.frequency_hz)
@@ -226,9 +226,7 @@ def free_space_maps(
     ground = points[0].reshape(-1, 3)
     x = torch.addcmul(tx_m[0], ground[:, :1] - tx_m[0], t)
     y = torch.addcmul(tx_m[1], ground[:, 1:2] - tx_m[1], t)
-    c = (x * (1.0 / cfg.cell_m)).long().clamp_(0, cols - 1)
-    r = (y * (1.0 / cfg.cell_m)).long().clamp_(0, rows - 1)
-    profile = height_m.reshape(-1).float()[r * cols + c]  # (H·W, T)
+    profile = _height_at(height_m.float(), x, y, cfg.cell_m)  # (H·W, T)
     z = torch.tensor(cfg.layer_heights_m)[:, None, None]
     line = torch.addcmul(tx_m[2], z - tx_m[2], t)  # (L, 1, T)
     # Fresnel–Kirchhoff ν of each point of the path as an edge, with d1 = t·d, d2 = (1 − t)·d:
@@ -239,8 +237,4 @@ def free_space_maps(
     worst = ((profile[None] - line) * along).amax(-1)  # (L, H·W); > 0: a building cuts the path
     visible = worst <= 0
     nu = worst * torch.rsqrt(distance.reshape(layers, -1))
-    return FreeSpaceMaps(
-        (gain.clamp(-CLIP_DB, 0.0) + CLIP_DB) / CLIP_DB,
-        visible.reshape(shape).float(),
-        knife_edge_loss_db(nu).reshape(shape) / CLIP_DB,
-    )
+    return FreeSpaceMaps(gain, visible.reshape(shape).float(), knife_edge_loss_db(nu).reshape(shape))

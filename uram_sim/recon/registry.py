@@ -63,7 +63,13 @@ def make_reconstructor(spec: str, **kwargs: Any) -> Reconstructor:
     Raises:
         KeyError: no such name; the message lists the registered ones.
     """
-    name, _, model_path = spec.partition("@")
+    name, model_path = parse_spec(spec)
     if model_path:
         kwargs = {"model_path": model_path, **kwargs}
     return RECONSTRUCTORS.make(name, **kwargs)
+
+
+def parse_spec(spec: str) -> tuple[str, str | None]:
+    """``(name, model_path)`` of a spec: ``name`` alone, or ``name@path``."""
+    name, _, model_path = spec.partition("@")
+    return name, model_path or None

@@ -25,7 +25,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from uram_sim.recon.belief import HEIGHT_SCALE_M
-from uram_sim.recon.free_space import CLIP_DB, FreeSpaceConfig, FreeSpaceMaps, free_space_maps, locate_transmitter
+from uram_sim.recon.free_space import FreeSpaceConfig, FreeSpaceMaps, free_space_maps, locate_transmitter
 
 LOGVAR_RANGE = (-12.0, 2.0)  # σ² of a normalised value: from ~6e-6 to ~7
 
@@ -179,13 +179,9 @@ class BayesianUNet(nn.Module):
         if self.config.free_space is not None:
             prior = self.free_space_prior(x)
             # the gain in 10 dB steps about 70 dB of loss and the knife edge in 20 dB steps, so
-            # both spread over about one unit as the other inputs do; in the normalised unit the
-            # free-space gain only moves from 0.60 to 0.41 between 10 and 280 m
-            parts += [
-                (prior.gain * CLIP_DB - (CLIP_DB - 70.0)) / 10.0,
-                prior.visible,
-                prior.knife_edge * (CLIP_DB / 20.0),
-            ]
+            # both spread over about one unit as the other inputs do (in the normalised unit the
+            # free-space gain would only move from 0.60 to 0.41 between 10 and 280 m)
+            parts += [(prior.gain_db + 70.0) / 10.0, prior.visible, prior.knife_edge_db / 20.0]
         if self.fill is not None:
             parts.append(self.fill(radio, mask))
         return torch.cat(parts, dim=1) if len(parts) > 1 else x
