@@ -85,6 +85,17 @@ def test_build_resumes_and_extends(tmp_path):
     verify_dataset(folder)
 
 
+def test_an_extension_stays_in_the_splits_built(tmp_path):
+    folder = tmp_path / "micro"
+    build_dataset(micro_config(), folder, show_bar=False, progress=lambda _: None)
+    build_dataset(micro_config(tx=2), folder, splits=["train"], show_bar=False, progress=lambda _: None)
+    counts = {s["split"]: (s["tx_count"], s["tx_done"]) for s in load_manifest(folder)["scenes"]}
+    assert counts == {"train": (2, 2), "eval": (1, 1)}
+    verify_dataset(folder)
+    with pytest.raises(DatasetError, match="do not exist"):
+        build_dataset(micro_config(), folder, splits=["training"], show_bar=False)
+
+
 def test_dataset_cli_info_and_verify(capsys):
     assert main(["dataset", "info", "fixture"]) == 0
     out = capsys.readouterr().out

@@ -9,8 +9,8 @@ import torch
 
 from uram_sim.city import GridSpec
 from uram_sim.recon import Belief, Observation, available_reconstructors, make_reconstructor, register_reconstructor
-from uram_sim.recon.masks import block_geometry_mask, iid_radio_mask, trajectory_radio_mask
-from uram_sim.recon.train import TrainConfig, load_maps, train_bayes_unet
+from uram_sim.recon.masks import block_geometry_mask, iid_radio_mask, scanner_readings, trajectory_radio_mask
+from uram_sim.recon.train import TrainConfig, keep_scenes, load_maps, train_bayes_unet
 from uram_sim.recon.unet import BayesianUNet, SparseFill, UNetConfig, _dropout, gaussian_nll
 
 GRID = GridSpec(cell_m=8.0, shape=(25, 25), layer_heights_m=(10.0, 30.0))
@@ -44,6 +44,35 @@ def test_masks_keep_what_they_say():
     g = block_geometry_mask((25, 25), 5, 0.5, rng)
     blocks = g.reshape(5, 5, 5, 5).transpose(0, 2, 1, 3).reshape(25, 25)
     assert set(np.unique(blocks.mean(axis=1))) <= {0.0, 1.0}  # whole patches
+
+
+def test_scanner_readings_are_noisy_and_censored_at_the_floor_as_the_scanner_reports_them(fixture_maps):
+    from uram_sim.radio.field import RadioField
+    from uram_sim.radio.scanner import ScannerConfig, SpectrumScanner
+    from uram_sim.recon.train import make_inputs
+
+    truth = np.linspace(0, 1, 2 * 30 * 30).reshape(2, 30, 30)
+    plain = scanner_readings(truth, 2.0, np.random.default_rng(0))
+    floored = scanner_readings(truth, 2.0, np.random.default_rng(0), floor_gain_db=-120.0)
+    assert np.std(plain - truth) == pytest.approx(2.0 / 150, rel=0.1) and plain.min() >= 0
+    assert floored.min() == pytest.approx(0.2)  # −120 dB of path gain, normalised
+    assert np.array_equal(floored, np.maximum(plain, 0.2))  # the same noise: the floor draws nothing
+    # the scanner's own floor, in path gain, is that value at the datasets' 0 dBm transmit power
+    assert ScannerConfig().sensitivity_dbm == -120.0
+    field_db = np.full((1, 4, 4), -140.0)
+    grid = GridSpec(cell_m=10.0, shape=(4, 4), layer_heights_m=(10.0,))
+    scan = SpectrumScanner(RadioField(field_db.astype(np.float32), grid, np.zeros(3)), ScannerConfig(noise_std_db=0))
+    assert scan.sample(np.array([0.0, 1.0]), np.array([[15.0, 15.0, 10.0]] * 2)).gain_db.max() == -120.0
+    # training censors the share of maps it is told to, and only those
+    idx = np.repeat(np.arange(len(fixture_maps.target)), 4)
+    layers = fixture_maps.target.shape[1]
+    for share, expect in ((0.0, 0.0), (0.5, 0.5), (1.0, 1.0)):
+        cfg = TrainConfig(dataset="fixture", floor_share=share, input_noise_db=0.0, trajectory_mask_prob=0.0)
+        x, target, _ = make_inputs(fixture_maps, idx, 0.5, cfg, GRID, np.random.default_rng(0))
+        radio, mask = x[:, :layers], x[:, layers : 2 * layers].bool()
+        low = mask & (target < 0.19)
+        censored = [bool((radio[i][low[i]] >= 0.2 - 1e-6).all()) for i in range(len(idx)) if low[i].any()]
+        assert np.mean(censored) == pytest.approx(expect, abs=0.25)
 
 
 def test_augmented_minibatches_keep_radio_targets_and_geometry_together(fixture_maps):
@@ -257,6 +286,16 @@ def test_training_writes_the_agent_and_resumes(tmp_path):
         make_reconstructor("bayes_unet", model_path=tmp_path / "none.pt")
 
 
+def test_a_scene_subset_keeps_whole_scenes(fixture_maps):
+    scenes = sorted(set(fixture_maps.scene))
+    kept = keep_scenes(fixture_maps, 2, seed=0)
+    assert len(set(kept.scene)) == 2
+    assert len(kept.target) == sum(s in set(kept.scene) for s in fixture_maps.scene)  # every map of a kept scene
+    assert kept.scene == keep_scenes(fixture_maps, 2, seed=0).scene  # the seed decides
+    with pytest.raises(ValueError, match=f"between 1 and the {len(scenes)} training scenes"):
+        keep_scenes(fixture_maps, len(scenes) + 1, seed=0)
+
+
 def test_offline_benchmark_writes_its_tables(tmp_path, capsys):
     from uram_sim.bench.recon_offline import belief_metrics, benchmark_fields
     from uram_sim.cli import main
@@ -295,6 +334,16 @@ def test_offline_benchmark_writes_its_tables(tmp_path, capsys):
     assert names == {"rows.csv", "summary.csv", "summary.md", "rmse_vs_sampling.png"}
     table = (tmp_path / "summary.md").read_text()
     assert table.count("| idw |") == 21  # 3 geometry shares × (4 i.i.d. + 3 flight masks)
+
+    from uram_sim.bench.recon_offline import OfflineBenchConfig, run_offline_benchmark
+
+    cfg = OfflineBenchConfig(
+        dataset="fixture", reconstructors=("idw",), iid_fractions=(0.1,), trajectory_km=(), geometry_visible=(1.0,)
+    )
+    plain = run_offline_benchmark(cfg, progress=lambda _: None)
+    floored = run_offline_benchmark(replace(cfg, floor_gain_db=-120.0), progress=lambda _: None)
+    assert [r["observed_cells"] for r in plain] == [r["observed_cells"] for r in floored]  # the same masks
+    assert [r["rmse"] for r in plain] != [r["rmse"] for r in floored]  # censored samples: other beliefs
 
 
 def test_gp_dkl_pretrains_and_conditions_on_samples(tmp_path, fixture_maps):

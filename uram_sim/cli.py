@@ -321,6 +321,8 @@ def cmd_train_recon(args: argparse.Namespace) -> None:
         trajectory_mask_prob=args.trajectory_mask_prob,
         augment=not args.no_augment,
         nll_beta=args.nll_beta,
+        floor_share=args.floor_share,
+        train_scenes=args.train_scenes,
         unet=UNetConfig(
             width=args.width,
             fill_sigmas=() if args.no_fill else UNetConfig.fill_sigmas,
@@ -359,6 +361,7 @@ def cmd_bench_recon(args: argparse.Namespace) -> None:
         dataset=args.dataset,
         reconstructors=tuple(args.reconstructors.split(",")),
         max_maps=args.max_maps,
+        floor_gain_db=args.floor_db,
         seed=args.seed,
         **settings,
     )
@@ -595,6 +598,11 @@ def build_parser() -> argparse.ArgumentParser:
     brec.add_argument("--iid", type=_numbers, help="i.i.d. sampling shares (default 0.005,0.01,0.02,0.05)")
     brec.add_argument("--flight-km", type=_numbers, help="flight-mask lengths [km] (default 1,2,4)")
     brec.add_argument("--geometry", type=_numbers, help="visible shares of the height map (default 0,0.5,1)")
+    brec.add_argument(
+        "--floor-db",
+        type=float,
+        help="censor the samples at this path gain [dB], as the closed loop's scanner does (-120); default: no floor",
+    )
     brec.add_argument("--seed", type=int, default=0)
     brec.add_argument("--out-dir", default="bench-recon")
     brec.set_defaults(func=cmd_bench_recon)
@@ -614,7 +622,11 @@ def build_parser() -> argparse.ArgumentParser:
     dbuild = dataset.add_parser("build", help="plan and trace a dataset (resumable)")
     dbuild.add_argument("--name", default="uram-150", help="uram-150 (the paper's layout) or fixture (tiny, for tests)")
     dbuild.add_argument("--out-dir", help="folder (default: assets/datasets/<name>)")
-    dbuild.add_argument("--tx-per-scene", type=int, help="transmitters per scene in every split (paper: 25)")
+    dbuild.add_argument(
+        "--tx-per-scene",
+        type=int,
+        help="transmitters per scene in the splits built (paper: 25); a larger count extends a built dataset",
+    )
     dbuild.add_argument("--samples", type=_positive, help="rays per transmitter in every split (paper scale: 1e8)")
     dbuild.add_argument("--workers", type=int, default=1, help="scenes in parallel")
     dbuild.add_argument("--executor", choices=("local", "ray"), default="local")
@@ -649,6 +661,17 @@ def build_parser() -> argparse.ArgumentParser:
         help="locate the transmitter from the samples and feed its free-space gain and line of sight to the network",
     )
     trec.add_argument("--convs-per-stage", type=int, default=1, help="3 × 3 convolutions per UNet stage (the paper: 1)")
+    trec.add_argument(
+        "--floor-share",
+        type=float,
+        default=0.0,
+        help="share of the maps whose samples are censored at the scanner's -120 dB floor, as in the closed loop",
+    )
+    trec.add_argument(
+        "--train-scenes",
+        type=int,
+        help="train on this many of the training scenes, drawn by the seed (default: all; validation is unchanged)",
+    )
     trec.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     trec.add_argument("--seed", type=int, default=0)
     trec.add_argument("--restart", action="store_true", help="ignore an existing checkpoint")

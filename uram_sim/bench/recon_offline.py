@@ -27,7 +27,7 @@ from scipy import stats as sps
 from uram_sim.fileio import atomic_write_bytes, atomic_write_csv, atomic_write_text
 from uram_sim.radio.field import CLIP_DB
 from uram_sim.recon.belief import Observation
-from uram_sim.recon.masks import block_geometry_mask, iid_radio_mask, trajectory_radio_mask
+from uram_sim.recon.masks import block_geometry_mask, iid_radio_mask, scanner_readings, trajectory_radio_mask
 from uram_sim.recon.registry import make_reconstructor
 from uram_sim.recon.train import load_maps
 
@@ -46,6 +46,9 @@ class OfflineBenchConfig:
         trajectory_km: Lengths of the flight-shaped masks [km].
         geometry_visible: Shares of the height map visible.
         noise_db: Scanner noise on observed values [dB].
+        floor_gain_db: Censor observed values at this path gain [dB], as the scanner reports
+            readings below its sensitivity (−120 dB: the closed loop's scanner); ``None``, the
+            benchmark's protocol, does not.
         max_maps: Use at most this many test fields, spread evenly over the field list so
             every test scene is represented (``None``: all).
         seed: Seed of the masks.
@@ -57,6 +60,7 @@ class OfflineBenchConfig:
     trajectory_km: tuple[float, ...] = (1.0, 2.0, 4.0)
     geometry_visible: tuple[float, ...] = (0.0, 0.5, 1.0)
     noise_db: float = 2.0
+    floor_gain_db: float | None = None
     max_maps: int | None = None
     seed: int = 0
 
@@ -119,7 +123,7 @@ def run_offline_benchmark(cfg: OfflineBenchConfig, progress: Callable[[str], Non
             mask = iid_radio_mask(valid, amount, rng)
         else:
             mask = trajectory_radio_mask(valid, grid, 1.0, rng, max_length_m=amount * 1000.0)
-        values = np.clip(truth + rng.normal(0, cfg.noise_db / CLIP_DB, truth.shape), 0, 1)
+        values = scanner_readings(truth, cfg.noise_db, rng, cfg.floor_gain_db)
         geo = (
             block_geometry_mask(grid.shape, 5, geo_share, rng)
             if 0 < geo_share < 1

@@ -370,7 +370,7 @@ def build_dataset(
 
     Args:
         cfg: What the dataset contains (ignored but for ``quality.tx_per_scene`` if the
-            dataset is already planned: a larger count extends every scene).
+            dataset is already planned: a larger count extends the scenes of ``splits``).
         folder: Where; default ``assets/datasets/<name>``.
         workers: Scenes traced in parallel (local processes, or Ray tasks).
         executor: ``"local"`` (process pool) or ``"ray"``.
@@ -384,9 +384,15 @@ def build_dataset(
     """
     folder = folder or DATASETS_DIR / cfg.name
     folder.mkdir(parents=True, exist_ok=True)
+    splits = tuple(splits)
+    unknown = sorted(set(splits) - set(SPLITS))
+    if unknown:
+        raise DatasetError(f"splits {unknown} do not exist; pick from {list(SPLITS)}")
     if (folder / "manifest.json").is_file():
         manifest = load_manifest(folder)
-        for s in manifest["scenes"]:  # a larger build extends a smaller one
+        for s in manifest["scenes"]:  # a larger build extends a smaller one, in the splits built now
+            if s["split"] not in splits:
+                continue
             want = cfg.quality[s["split"]].tx_per_scene
             if want > s["tx_count"]:
                 s["tx_count"] = min(want, len(s["transmitters"]))

@@ -6,6 +6,8 @@
   and 10 m/s, long enough to observe about the same number of cells.
 - **Block-wise geometric masks**: the height map split into s × s patches, each kept with
   probability p_g (p_g itself drawn from a range, as viewpoints and occlusion vary).
+- **Scanner readings** of the observed cells: the value with the scanner's Gaussian noise
+  and, optionally, censored at its sensitivity floor (:func:`scanner_readings`).
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ import math
 import numpy as np
 
 from uram_sim.city.grid import GridSpec
+from uram_sim.radio.field import CLIP_DB, normalize_gain_db
 
 
 def iid_radio_mask(valid: np.ndarray, keep: float, rng: np.random.Generator) -> np.ndarray:
@@ -70,3 +73,21 @@ def block_geometry_mask(shape: tuple[int, int], patch: int, keep: float, rng: np
     rows, cols = math.ceil(shape[0] / patch), math.ceil(shape[1] / patch)
     blocks = rng.random((rows, cols)) < keep
     return np.kron(blocks, np.ones((patch, patch), bool))[: shape[0], : shape[1]]
+
+
+def scanner_readings(
+    truth: np.ndarray, noise_db: float, rng: np.random.Generator, floor_gain_db: float | None = None
+) -> np.ndarray:
+    """What the spectrum scanner reads at every cell of a normalised map ``truth``.
+
+    Gaussian noise of ``noise_db`` [dB], clipped to the normalised range; with
+    ``floor_gain_db``, readings weaker than that path gain [dB] are reported at it, as
+    :class:`uram_sim.radio.scanner.SpectrumScanner` reports them at its sensitivity (−120 dBm
+    at the datasets' 0 dBm transmit power: −120 dB, 0.2 normalised). About a tenth of the
+    valid cells of ``uram-150`` (a quarter at 10 m) lie below it, all of the no-ray cells among
+    them. The noise is drawn for every cell, so the random stream does not depend on the floor.
+    """
+    values = np.clip(truth + rng.normal(0, noise_db / CLIP_DB, truth.shape), 0, 1)
+    if floor_gain_db is not None:
+        values = np.maximum(values, normalize_gain_db(np.float64(floor_gain_db)))
+    return values

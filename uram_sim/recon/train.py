@@ -30,9 +30,9 @@ from uram_sim.city.cuboids import cuboid_city
 from uram_sim.city.raster import rasterize_city
 from uram_sim.fileio import atomic_write_csv, atomic_write_text
 from uram_sim.radio.dataset import dataset_dir, load_manifest
-from uram_sim.radio.field import CLIP_DB, grid_from_doc, load_shard, normalize_gain_db, valid_cells
+from uram_sim.radio.field import grid_from_doc, load_shard, normalize_gain_db, valid_cells
 from uram_sim.recon.belief import HEIGHT_SCALE_M
-from uram_sim.recon.masks import block_geometry_mask, iid_radio_mask, trajectory_radio_mask
+from uram_sim.recon.masks import block_geometry_mask, iid_radio_mask, scanner_readings, trajectory_radio_mask
 from uram_sim.recon.storage import save_torch
 from uram_sim.recon.unet import BayesianUNet, UNetConfig, gaussian_nll
 
@@ -59,10 +59,19 @@ class TrainConfig:
         geometry_patch: Side of the geometric mask's patches [cells].
         geometry_keep: Range of p_g, the keep probability of a patch.
         input_noise_db: Gaussian noise on observed radio values, as the scanner adds [dB].
+        floor_share: Share of the minibatch maps whose observed values are censored at
+            ``floor_gain_db``, as the scanner reports every reading below its sensitivity at
+            the floor. A closed-loop episode's samples always are; the offline benchmark's are
+            with ``--floor-db``. 0 trains as before session 8.
+        floor_gain_db: The scanner's floor in path gain [dB]: its sensitivity (−120 dBm,
+            :class:`uram_sim.radio.scanner.ScannerConfig`) at the datasets' 0 dBm transmit power.
         nll_beta: β of the β-NLL (0: the paper's plain heteroscedastic NLL); see ``gaussian_nll``.
         augment: Rotate (by multiples of 90°) and mirror each training map at random; the
             physics does not change under these symmetries of the square scene.
         val_fraction: Share of the training scenes held out for validation and η.
+        train_scenes: Train on this many of the scenes left after the hold-out, drawn by the
+            seed (``None``: all of them). For data-scaling studies: the validation scenes
+            stay the same whatever the count.
         unet: Architecture.
         eval_samples: MC-dropout passes S at inference.
         threads: Torch CPU threads.
@@ -80,9 +89,12 @@ class TrainConfig:
     geometry_patch: int = 5
     geometry_keep: tuple[float, float] = (0.0, 1.0)
     input_noise_db: float = 2.0
+    floor_share: float = 0.0
+    floor_gain_db: float = -120.0
     nll_beta: float = 0.5
     augment: bool = True
     val_fraction: float = 0.1
+    train_scenes: int | None = None
     unet: UNetConfig = field(default_factory=UNetConfig)
     eval_samples: int = 10
     threads: int = 2
@@ -163,8 +175,9 @@ def make_inputs(
             lo = min(cfg.trajectory_keep_min, keep)
             share = math.exp(rng.uniform(math.log(lo), math.log(keep)))
             radio_mask = trajectory_radio_mask(valid, grid, share, rng)
-        noisy = target + rng.normal(0, cfg.input_noise_db / CLIP_DB, size=radio_mask.shape)
-        radio = np.where(radio_mask, np.clip(noisy, 0, 1), 0.0)
+        censored = cfg.floor_share > 0 and rng.random() < cfg.floor_share
+        readings = scanner_readings(target, cfg.input_noise_db, rng, cfg.floor_gain_db if censored else None)
+        radio = np.where(radio_mask, readings, 0.0)
         geo = block_geometry_mask(grid.shape, cfg.geometry_patch, rng.uniform(*cfg.geometry_keep), rng)
         xs.append(
             np.concatenate([radio, radio_mask, (np.where(geo, height, 0) / HEIGHT_SCALE_M)[None], geo[None]]).astype(
@@ -192,6 +205,15 @@ def split_validation(maps: MapSet, fraction: float, seed: int) -> tuple[MapSet, 
     if len(train.target) == 0:
         raise ValueError(f"no training maps left after holding out {fraction:.0%} of the scenes; lower val_fraction")
     return train, val
+
+
+def keep_scenes(maps: MapSet, count: int, seed: int) -> MapSet:
+    """The maps of ``count`` of the scenes, drawn by ``seed``."""
+    unique = sorted(set(maps.scene))
+    if not 1 <= count <= len(unique):
+        raise ValueError(f"train_scenes={count}: pick between 1 and the {len(unique)} training scenes there are")
+    kept = set(np.random.default_rng(seed).permutation(unique)[:count].tolist())
+    return _subset(maps, np.array([s in kept for s in maps.scene]))
 
 
 def _subset(maps: MapSet, keep: np.ndarray) -> MapSet:
@@ -245,6 +267,8 @@ def train_bayes_unet(cfg: TrainConfig, resume: bool = True, progress: bool = Tru
         raise ValueError(f"the dataset has {maps.target.shape[1]} layers, UNetConfig.layers is {cfg.unet.layers}")
     cfg = with_dataset_geometry(cfg, grid)
     train, val = split_validation(maps, cfg.val_fraction, cfg.seed)
+    if cfg.train_scenes is not None:
+        train = keep_scenes(train, cfg.train_scenes, cfg.seed)
     model = BayesianUNet(cfg.unet).to(memory_format=torch.channels_last)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.learning_rate)
     steps_per_epoch = max(1, math.ceil(len(train.target) / cfg.batch_size))
