@@ -31,6 +31,7 @@ from uram_sim.city.raster import rasterize_city
 from uram_sim.fileio import atomic_write_csv, atomic_write_text
 from uram_sim.radio.dataset import dataset_dir, load_manifest
 from uram_sim.radio.field import grid_from_doc, load_shard, normalize_gain_db, valid_cells
+from uram_sim.radio.scanner import ScannerConfig
 from uram_sim.recon.belief import HEIGHT_SCALE_M
 from uram_sim.recon.masks import block_geometry_mask, iid_radio_mask, scanner_readings, trajectory_radio_mask
 from uram_sim.recon.storage import save_torch
@@ -90,7 +91,7 @@ class TrainConfig:
     geometry_keep: tuple[float, float] = (0.0, 1.0)
     input_noise_db: float = 2.0
     floor_share: float = 0.0
-    floor_gain_db: float = -120.0
+    floor_gain_db: float = ScannerConfig().sensitivity_dbm  # at 0 dBm transmit power
     nll_beta: float = 0.5
     augment: bool = True
     val_fraction: float = 0.1
@@ -191,16 +192,20 @@ def make_inputs(
     return x, torch.from_numpy(np.stack(targets)), torch.from_numpy(np.stack(valids).astype(np.float32))
 
 
-def _split_scenes(scenes: list[str], fraction: float, seed: int) -> set[str]:
-    unique = sorted(set(scenes))
-    n_val = max(1, round(fraction * len(unique))) if len(unique) > 1 and fraction > 0 else 0
-    return set(np.random.default_rng(seed).permutation(unique)[:n_val].tolist())
+def _draw_scenes(scenes: list[str], count: int, seed: int) -> set[str]:
+    """``count`` of the distinct scene ids, drawn by ``seed``."""
+    return set(np.random.default_rng(seed).permutation(sorted(set(scenes)))[:count].tolist())
+
+
+def _in(maps: MapSet, scenes: set[str]) -> np.ndarray:
+    return np.array([s in scenes for s in maps.scene])
 
 
 def split_validation(maps: MapSet, fraction: float, seed: int) -> tuple[MapSet, MapSet]:
     """Training and validation maps, split by scene (a share ``fraction`` of the scenes held out)."""
-    val_scenes = _split_scenes(maps.scene, fraction, seed)
-    is_val = np.array([s in val_scenes for s in maps.scene])
+    unique = len(set(maps.scene))
+    n_val = max(1, round(fraction * unique)) if unique > 1 and fraction > 0 else 0
+    is_val = _in(maps, _draw_scenes(maps.scene, n_val, seed))
     train, val = _subset(maps, ~is_val), _subset(maps, is_val)
     if len(train.target) == 0:
         raise ValueError(f"no training maps left after holding out {fraction:.0%} of the scenes; lower val_fraction")
@@ -209,11 +214,10 @@ def split_validation(maps: MapSet, fraction: float, seed: int) -> tuple[MapSet, 
 
 def keep_scenes(maps: MapSet, count: int, seed: int) -> MapSet:
     """The maps of ``count`` of the scenes, drawn by ``seed``."""
-    unique = sorted(set(maps.scene))
-    if not 1 <= count <= len(unique):
-        raise ValueError(f"train_scenes={count}: pick between 1 and the {len(unique)} training scenes there are")
-    kept = set(np.random.default_rng(seed).permutation(unique)[:count].tolist())
-    return _subset(maps, np.array([s in kept for s in maps.scene]))
+    unique = len(set(maps.scene))
+    if not 1 <= count <= unique:
+        raise ValueError(f"train_scenes={count}: pick between 1 and the {unique} training scenes there are")
+    return _subset(maps, _in(maps, _draw_scenes(maps.scene, count, seed)))
 
 
 def _subset(maps: MapSet, keep: np.ndarray) -> MapSet:
