@@ -9,8 +9,17 @@ import torch
 
 from uram_sim.city import GridSpec
 from uram_sim.recon import Belief, Observation, available_reconstructors, make_reconstructor, register_reconstructor
+from uram_sim.recon.belief import calibration_error
 from uram_sim.recon.masks import block_geometry_mask, iid_radio_mask, scanner_readings, trajectory_radio_mask
-from uram_sim.recon.train import TrainConfig, keep_scenes, load_maps, train_bayes_unet
+from uram_sim.recon.train import (
+    TrainConfig,
+    fit_eta,
+    keep_scenes,
+    load_maps,
+    recalibrate,
+    train_bayes_unet,
+    train_config_from_doc,
+)
 from uram_sim.recon.unet import BayesianUNet, SparseFill, UNetConfig, _dropout, gaussian_nll
 
 GRID = GridSpec(cell_m=8.0, shape=(25, 25), layer_heights_m=(10.0, 30.0))
@@ -78,7 +87,9 @@ def test_scanner_readings_are_noisy_and_censored_at_the_floor_as_the_scanner_rep
 def test_augmented_minibatches_keep_radio_targets_and_geometry_together(fixture_maps):
     from uram_sim.recon.train import make_inputs
 
-    cfg = TrainConfig(dataset="fixture", input_noise_db=0.0, geometry_keep=(1.0, 1.0), trajectory_mask_prob=0.0)
+    cfg = TrainConfig(
+        dataset="fixture", input_noise_db=0.0, floor_share=0.0, geometry_keep=(1.0, 1.0), trajectory_mask_prob=0.0
+    )
     idx = np.arange(len(fixture_maps.target))
     plain = make_inputs(fixture_maps, idx, 0.3, cfg, GRID, np.random.default_rng(0))
     turned = make_inputs(fixture_maps, idx, 0.3, cfg, GRID, np.random.default_rng(0), augment=True)
@@ -284,6 +295,24 @@ def test_training_writes_the_agent_and_resumes(tmp_path):
     assert belief.mean.shape == (2, 25, 25) and belief.eta == pytest.approx(stats["eta"])
     with pytest.raises(FileNotFoundError, match="uram-sim train recon"):
         make_reconstructor("bayes_unet", model_path=tmp_path / "none.pt")
+    # η fitted again from the stored config: the same validation masks, the same η, weights kept
+    weights = torch.load(out / "model.pt", weights_only=False)["state_dict"]
+    again = recalibrate(out / "model.pt", threads=1)
+    record = torch.load(out / "model.pt", weights_only=False)
+    assert again["eta"] == pytest.approx(stats["eta"]) and record["eta"] == pytest.approx(stats["eta"])
+    assert all(torch.equal(weights[k], record["state_dict"][k]) for k in weights)
+    assert train_config_from_doc(record["train_config"]) == replace(cfg, epochs=3)
+
+
+def test_eta_is_fitted_to_cover_the_errors_at_every_level():
+    rng = np.random.default_rng(0)
+    epistemic, aleatoric = rng.uniform(0.5, 1.0, 20_000), rng.uniform(0.5, 2.0, 20_000)
+    for eta in (0.3, 2.0):
+        err2 = rng.normal(0.0, np.sqrt(epistemic + eta * aleatoric)) ** 2
+        assert fit_eta(err2, epistemic, aleatoric) == pytest.approx(eta, rel=0.15)
+    # the calibration error: 0 for Gaussian errors, large when the intervals are twice too wide
+    z = np.abs(rng.normal(size=20_000))
+    assert calibration_error(z) < 0.01 and calibration_error(z / 2) > 0.2
 
 
 def test_a_scene_subset_keeps_whole_scenes(fixture_maps):
@@ -331,9 +360,20 @@ def test_offline_benchmark_writes_its_tables(tmp_path, capsys):
         == 0
     )
     names = {p.name for p in tmp_path.iterdir()}
-    assert names == {"rows.csv", "summary.csv", "summary.md", "rmse_vs_sampling.png"}
+    assert names == {"rows.csv", "summary.csv", "paired.csv", "summary.md", "rmse_vs_sampling.png"}
     table = (tmp_path / "summary.md").read_text()
     assert table.count("| idw |") == 21  # 3 geometry shares × (4 i.i.d. + 3 flight masks)
+    assert "Paired against" not in table  # one reconstructor: nothing to pair
+
+    from uram_sim.bench.recon_offline import paired_against
+
+    # paired on the fields both were scored on; the other reconstructor is 0.01 worse on each
+    setting = {"mask": "iid", "amount": 0.02, "geometry_visible": 1.0}
+    scored = [setting | {"map": m, "reconstructor": "a", "rmse": 0.05 + 0.01 * m} for m in range(4)]
+    scored += [setting | {"map": m, "reconstructor": "b", "rmse": 0.06 + 0.01 * m + 1e-4 * (-1) ** m} for m in range(3)]
+    (pair,) = paired_against(scored, "a")
+    assert pair["reconstructor"] == "b" and pair["fields"] == 3 and pair["reference_better_share"] == 1.0
+    assert pair["rmse_diff_mean"] == pytest.approx(0.01 + 1e-4 / 3) and pair["rmse_diff_ci95"] < 0.001
 
     from uram_sim.bench.recon_offline import OfflineBenchConfig, run_offline_benchmark
 

@@ -309,9 +309,17 @@ def cmd_bench_radio(args: argparse.Namespace) -> None:
 
 def cmd_train_recon(args: argparse.Namespace) -> None:
     from uram_sim.recon.free_space import FreeSpaceConfig
-    from uram_sim.recon.train import TrainConfig, train_bayes_unet
+    from uram_sim.recon.train import TrainConfig, recalibrate, train_bayes_unet
     from uram_sim.recon.unet import UNetConfig
 
+    if args.recalibrate:
+        path = Path(args.out_dir) / "model.pt"
+        stats = recalibrate(path, threads=args.threads)
+        print(
+            f"recalibrated {path}: η = {stats['eta']:.3g}, validation calibration error {stats['ece']:.3f}, "
+            f"90 % interval coverage {100 * stats['coverage90']:.1f} %"
+        )
+        return
     cfg = TrainConfig(
         dataset=args.dataset,
         out_dir=args.out_dir,
@@ -387,7 +395,7 @@ def cmd_train_spectrum_surveying(args: argparse.Namespace) -> None:
     import torch
 
     from uram_sim.recon.spectrum_surveying import SSConfig, save_spectrum_surveying, train_spectrum_surveying
-    from uram_sim.recon.train import load_maps
+    from uram_sim.recon.train import TrainConfig, load_maps
 
     torch.set_num_threads(args.threads)
     maps, grid = load_maps(args.dataset)
@@ -399,6 +407,7 @@ def cmd_train_spectrum_surveying(args: argparse.Namespace) -> None:
         maps,
         grid,
         cfg,
+        train_cfg=TrainConfig(floor_share=args.floor_share),
         seed=args.seed,
         progress=True,
         out_dir=args.out_dir,
@@ -664,8 +673,8 @@ def build_parser() -> argparse.ArgumentParser:
     trec.add_argument(
         "--floor-share",
         type=float,
-        default=0.0,
-        help="share of the maps whose samples are censored at the scanner's -120 dB floor, as in the closed loop",
+        default=0.5,
+        help="share of the maps whose samples are censored at the scanner's -120 dB floor, as in closed loop (0: none)",
     )
     trec.add_argument(
         "--train-scenes",
@@ -675,6 +684,11 @@ def build_parser() -> argparse.ArgumentParser:
     trec.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     trec.add_argument("--seed", type=int, default=0)
     trec.add_argument("--restart", action="store_true", help="ignore an existing checkpoint")
+    trec.add_argument(
+        "--recalibrate",
+        action="store_true",
+        help="do not train: fit η of OUT_DIR/model.pt again on its validation scenes and rewrite it",
+    )
     trec.set_defaults(func=cmd_train_recon)
 
     tdkl = train.add_parser("gp-dkl", help="pretrain the GP-DKL feature extractor and kernel on the training maps")
@@ -693,6 +707,12 @@ def build_parser() -> argparse.ArgumentParser:
     tss.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     tss.add_argument("--seed", type=int, default=0)
     tss.add_argument("--val-fraction", type=float, default=0.1, help="share of the scenes held out for validation")
+    tss.add_argument(
+        "--floor-share",
+        type=float,
+        default=0.0,
+        help="share of the maps censored at the scanner's -120 dB floor (shipped weights: 0; the UNet's default: 0.5)",
+    )
     tss.add_argument("--restart", action="store_true", help="ignore an existing checkpoint")
     tss.set_defaults(func=cmd_train_spectrum_surveying)
 

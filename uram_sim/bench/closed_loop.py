@@ -30,9 +30,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from scipy import stats as sps
 from tqdm import tqdm
 
+from uram_sim.bench.paired import ci95, paired_differences
 from uram_sim.envs.radio_mapping import RadioMappingConfig, RadioMappingEnv, scene_config
 from uram_sim.envs.rollout import run_episode
 from uram_sim.fileio import atomic_write_bytes, atomic_write_csv, atomic_write_text
@@ -308,12 +308,6 @@ def run_closed_loop(cfg: ClosedLoopConfig, progress: bool = True) -> dict[str, A
 # --- reports ----------------------------------------------------------------------------------
 
 
-def _ci95(values: np.ndarray) -> float:
-    if len(values) < 2:
-        return float("nan")
-    return float(sps.t.ppf(0.975, len(values) - 1) * values.std(ddof=1) / math.sqrt(len(values)))
-
-
 def summarize(rows: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
     """Per (budget, planner, reconstructor): episodes, best / avg / worst RMSE and the rest."""
     cells: dict[tuple, list[dict[str, Any]]] = defaultdict(list)
@@ -331,7 +325,7 @@ def summarize(rows: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
                 "rmse_best": float(rmse.min()),
                 "rmse_avg": float(rmse.mean()),
                 "rmse_worst": float(rmse.max()),
-                "rmse_ci95": _ci95(rmse),
+                "rmse_ci95": ci95(rmse),
                 "rmse_db_avg": float(rmse.mean() * CLIP_DB),
                 "rmse_db_best": float(rmse.min() * CLIP_DB),
                 "rmse_db_worst": float(rmse.max() * CLIP_DB),
@@ -343,36 +337,6 @@ def summarize(rows: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
                 "distance_m_max": float(np.max([r["distance_m"] for r in rs])),
                 "steps_avg": float(np.mean([r["steps"] for r in rs])),
                 "wall_s_avg": float(np.mean([r["wall_s"] for r in rs])),
-            }
-        )
-    return out
-
-
-def paired_differences(rows: Iterable[dict[str, Any]], reference: str) -> list[dict[str, Any]]:
-    """Per (budget, reconstructor, planner ≠ reference): mean per-episode RMSE difference
-    (planner − reference) over the episodes both flew, with its 95 % CI."""
-    by: dict[tuple, dict[str, float]] = defaultdict(dict)
-    for r in rows:
-        by[(r["budget_km"], r["reconstructor"], r["planner"])][r["episode"]] = r["rmse"]
-    out = []
-    for (budget, recon, planner), per_ep in sorted(by.items()):
-        ref = by.get((budget, recon, reference))
-        if planner == reference or not ref:
-            continue
-        common = sorted(set(per_ep) & set(ref))
-        if not common:
-            continue
-        d = np.array([per_ep[e] - ref[e] for e in common])
-        out.append(
-            {
-                "budget_km": budget,
-                "reconstructor": recon,
-                "planner": planner,
-                "reference": reference,
-                "episodes": len(common),
-                "rmse_diff_mean": float(d.mean()),
-                "rmse_diff_ci95": _ci95(d),
-                "reference_better_share": float(np.mean(d > 0)),
             }
         )
     return out
@@ -403,7 +367,14 @@ def write_reports(out: Path, rows: list[dict[str, Any]], cfg: ClosedLoopConfig) 
     cells = summarize(rows)
     planners = [p for p in cfg.planners if any(c["planner"] == p for c in cells)]
     recons = [r for r in cfg.reconstructors if any(c["reconstructor"] == r for c in cells)]
-    paired = paired_differences(rows, cfg.planners[0])
+    paired = paired_differences(
+        rows,
+        group=("budget_km", "reconstructor"),
+        arm="planner",
+        unit="episode",
+        reference=cfg.planners[0],
+        count_key="episodes",
+    )
     flat = [{k: v for k, v in r.items() if not isinstance(v, list)} for r in rows]
     atomic_write_csv(out / "episodes.csv", flat)
     atomic_write_csv(out / "cells.csv", cells)

@@ -16,7 +16,7 @@ from __future__ import annotations
 import io
 import time
 from collections import defaultdict
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -24,15 +24,13 @@ from typing import Any
 import numpy as np
 from scipy import stats as sps
 
+from uram_sim.bench.paired import paired_differences
 from uram_sim.fileio import atomic_write_bytes, atomic_write_csv, atomic_write_text
 from uram_sim.radio.field import CLIP_DB
-from uram_sim.recon.belief import Observation
+from uram_sim.recon.belief import Observation, calibration_error, interval_coverage
 from uram_sim.recon.masks import block_geometry_mask, iid_radio_mask, scanner_readings, trajectory_radio_mask
 from uram_sim.recon.registry import make_reconstructor
 from uram_sim.recon.train import load_maps
-
-Z = {0.5: 0.6744897501960817, 0.9: 1.6448536269514722, 0.95: 1.959963984540054}
-ECE_LEVELS = np.linspace(0.05, 0.95, 10)
 
 
 @dataclass(frozen=True)
@@ -71,17 +69,14 @@ def belief_metrics(mean: np.ndarray, uncertainty: np.ndarray, truth: np.ndarray,
     u = np.maximum(uncertainty[valid], 1e-12)
     rmse = float(np.sqrt(np.mean(err**2)))
     z = np.abs(err) / np.sqrt(u)
-    coverage = {level: float(np.mean(z <= zc)) for level, zc in Z.items()}
-    nominal = ECE_LEVELS
-    observed = np.array([np.mean(z <= sps.norm.ppf(0.5 + c / 2)) for c in nominal])
     rho = sps.spearmanr(u, err**2).statistic if len(err) > 2 else np.nan
     out = {
         "rmse": rmse,
         "rmse_db": rmse * CLIP_DB,
-        "coverage50": coverage[0.5],
-        "coverage90": coverage[0.9],
-        "coverage95": coverage[0.95],
-        "ece": float(np.mean(np.abs(observed - nominal))),
+        "coverage50": interval_coverage(z, 0.5),
+        "coverage90": interval_coverage(z, 0.9),
+        "coverage95": interval_coverage(z, 0.95),
+        "ece": calibration_error(z),
         "spearman": float(rho),
     }
     for k in range(truth.shape[0]):
@@ -192,31 +187,78 @@ def summarize(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
     return out
 
 
+def _setting(row: dict[str, Any]) -> str:
+    """The mask, amount and geometry cells of a table row."""
+    amount = f"{100 * row['amount']:g} %" if row["mask"] == "iid" else f"{row['amount']:g} km"
+    return f"{row['mask']} | {amount} | {100 * row['geometry_visible']:.0f} %"
+
+
+def _markdown(header: Sequence[str], body: Iterable[str]) -> str:
+    """A Markdown table: the header's cells, then one line per body row (its cells, joined)."""
+    return "\n".join(["| " + " | ".join(header) + " |", "|" + "---|" * len(header), *(f"| {r} |" for r in body)])
+
+
 def markdown_table(summary: Sequence[dict[str, Any]]) -> str:
-    lines = [
-        "| reconstructor | mask | amount | geometry | RMSE | RMSE dB | cov 50 | cov 90 | cov 95 | ECE | Spearman "
-        "| ms |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
-    ]
-    for s in summary:
-        amount = f"{100 * s['amount']:g} %" if s["mask"] == "iid" else f"{s['amount']:g} km"
-        lines.append(
-            f"| {s['reconstructor']} | {s['mask']} | {amount} | {100 * s['geometry_visible']:.0f} % | "
-            f"{s['rmse']:.4f} | {s['rmse_db']:.2f} | {s['coverage50']:.3f} | {s['coverage90']:.3f} | "
-            f"{s['coverage95']:.3f} | {s['ece']:.3f} | {s['spearman']:.3f} | {s['latency_ms']:.1f} |"
-        )
-    return "\n".join(lines)
+    header = ("reconstructor", "mask", "amount", "geometry", "RMSE", "RMSE dB", "cov 50", "cov 90", "cov 95", "ECE")
+    return _markdown(
+        (*header, "Spearman", "ms"),
+        (
+            f"{s['reconstructor']} | {_setting(s)} | {s['rmse']:.4f} | {s['rmse_db']:.2f} | {s['coverage50']:.3f} | "
+            f"{s['coverage90']:.3f} | {s['coverage95']:.3f} | {s['ece']:.3f} | {s['spearman']:.3f} | "
+            f"{s['latency_ms']:.1f}"
+            for s in summary
+        ),
+    )
+
+
+def paired_against(rows: Sequence[dict[str, Any]], reference: str) -> list[dict[str, Any]]:
+    """Per setting and reconstructor ≠ ``reference``: RMSE(reconstructor) − RMSE(reference)
+    over the fields both were scored on (the same masks), mean and 95 % CI."""
+    return paired_differences(
+        rows,
+        group=("mask", "amount", "geometry_visible"),
+        arm="reconstructor",
+        unit="map",
+        reference=reference,
+        count_key="fields",
+    )
+
+
+def paired_table(paired: Sequence[dict[str, Any]]) -> str:
+    return _markdown(
+        (
+            "mask",
+            "amount",
+            "geometry",
+            "reconstructor",
+            "fields",
+            "RMSE − RMSE(reference), mean ± 95 % CI",
+            "fields where the reference is better",
+        ),
+        (
+            f"{_setting(p)} | {p['reconstructor']} | {p['fields']} | {p['rmse_diff_mean']:+.4f} ± "
+            f"{p['rmse_diff_ci95']:.4f} | {100 * p['reference_better_share']:.0f} %"
+            for p in paired
+        ),
+    )
 
 
 def write_outputs(rows: Sequence[dict[str, Any]], out_dir: str | Path) -> list[Path]:
-    """``rows.csv``, ``summary.csv``, ``summary.md`` and ``rmse_vs_sampling.png`` (atomically)."""
+    """``rows.csv``, ``summary.csv``, ``paired.csv``, ``summary.md`` (the means, then every
+    reconstructor paired against the first one benchmarked) and ``rmse_vs_sampling.png``
+    (atomically)."""
     out = Path(out_dir)
     summary = summarize(rows)
+    reference = rows[0]["reconstructor"] if rows else ""
+    paired = paired_against(rows, reference)
     paths = []
-    for name, data in (("rows.csv", rows), ("summary.csv", summary)):
+    for name, data in (("rows.csv", rows), ("summary.csv", summary), ("paired.csv", paired)):
         atomic_write_csv(out / name, data)
         paths.append(out / name)
-    atomic_write_text(out / "summary.md", markdown_table(summary) + "\n")
+    text = markdown_table(summary) + "\n"
+    if paired:
+        text += f"\n## Paired against `{reference}` (same fields and masks)\n\n" + paired_table(paired) + "\n"
+    atomic_write_text(out / "summary.md", text)
     paths.append(out / "summary.md")
     import matplotlib
 

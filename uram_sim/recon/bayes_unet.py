@@ -8,7 +8,6 @@ import numpy as np
 import torch
 
 from uram_sim.recon.belief import Belief, Observation
-from uram_sim.recon.free_space import FreeSpaceConfig
 from uram_sim.recon.registry import register_reconstructor
 from uram_sim.recon.unet import BayesianUNet, UNetConfig, native_bf16
 
@@ -25,14 +24,7 @@ def load_model(path: str | Path) -> tuple[BayesianUNet, dict]:
             f"(it writes agents/bayes_unet/model.pt)"
         )
     record = torch.load(p, weights_only=False, map_location="cpu")
-    cfg = record["unet"]
-    # models saved before these options existed: plain inputs, one conv per stage
-    doc = {"fill_sigmas": (), "convs_per_stage": 1, **cfg}
-    doc |= {"multipliers": tuple(doc["multipliers"]), "fill_sigmas": tuple(doc["fill_sigmas"])}
-    if doc.get("free_space") is not None:
-        prior = {k: tuple(v) if isinstance(v, list) else v for k, v in doc["free_space"].items()}
-        doc["free_space"] = FreeSpaceConfig(**prior)
-    model = BayesianUNet(UNetConfig(**doc))
+    model = BayesianUNet(UNetConfig.from_doc(record["unet"]))
     model.load_state_dict(record["state_dict"])
     model.to(memory_format=torch.channels_last)
     model.eval()

@@ -6,6 +6,7 @@ Both live on the field's grid, in the paper's normalised unit (path loss clipped
 
 from __future__ import annotations
 
+import statistics
 from dataclasses import dataclass
 
 import numpy as np
@@ -14,6 +15,23 @@ from uram_sim.city.grid import GridSpec
 from uram_sim.radio.field import CLIP_DB, denormalize_to_gain_db, normalize_gain_db
 
 HEIGHT_SCALE_M = 100.0  # heights enter networks divided by this
+
+# the central Gaussian intervals over which calibration is judged, and their half-widths in σ
+CALIBRATION_LEVELS = np.linspace(0.05, 0.95, 10)
+_HALF_WIDTHS = np.array([statistics.NormalDist().inv_cdf(0.5 + c / 2) for c in CALIBRATION_LEVELS])
+
+
+def interval_coverage(z: np.ndarray, level: float) -> float:
+    """Share of the standardised errors ``z = |error| / √U`` inside the central ``level`` interval."""
+    return float(np.mean(z <= statistics.NormalDist().inv_cdf(0.5 + level / 2)))
+
+
+def calibration_error(z: np.ndarray) -> float:
+    """Expected calibration error of standardised errors ``z = |error| / √U``: the mean, over
+    :data:`CALIBRATION_LEVELS`, of |coverage of the central Gaussian interval − its level|."""
+    z = np.sort(np.asarray(z, dtype=np.float64).ravel())
+    covered = np.searchsorted(z, _HALF_WIDTHS, side="right") / max(len(z), 1)
+    return float(np.mean(np.abs(covered - CALIBRATION_LEVELS)))
 
 
 @dataclass(frozen=True)

@@ -5,7 +5,8 @@ one with probability ``trajectory_mask_prob``) whose keep rate follows the maski
 curriculum (linear from 0.8 to 0.98 over the epochs, so from 20 % to 2 % of the cells),
 and a block-wise geometric mask. The loss is the heteroscedastic NLL over valid cells.
 After training, η (the weight of the aleatoric variance in U) is calibrated on the
-validation scenes and stored with the weights.
+validation scenes (the Gaussian intervals of U covering the errors at every level) and
+stored with the weights; :func:`recalibrate` fits it again for a trained model.
 
 Checkpoints are written atomically after every epoch; ``resume=True`` continues from the
 last one. ``log.csv`` gets one row per epoch.
@@ -32,7 +33,7 @@ from uram_sim.fileio import atomic_write_csv, atomic_write_text
 from uram_sim.radio.dataset import dataset_dir, load_manifest
 from uram_sim.radio.field import grid_from_doc, load_shard, normalize_gain_db, valid_cells
 from uram_sim.radio.scanner import ScannerConfig
-from uram_sim.recon.belief import HEIGHT_SCALE_M
+from uram_sim.recon.belief import HEIGHT_SCALE_M, calibration_error, interval_coverage
 from uram_sim.recon.masks import block_geometry_mask, iid_radio_mask, scanner_readings, trajectory_radio_mask
 from uram_sim.recon.storage import save_torch
 from uram_sim.recon.unet import BayesianUNet, UNetConfig, gaussian_nll
@@ -63,7 +64,7 @@ class TrainConfig:
         floor_share: Share of the minibatch maps whose observed values are censored at
             ``floor_gain_db``, as the scanner reports every reading below its sensitivity at
             the floor. A closed-loop episode's samples always are; the offline benchmark's are
-            with ``--floor-db``. 0 trains as before session 8.
+            with ``--floor-db``. 0 trains as before session 9 (uncensored).
         floor_gain_db: The scanner's floor in path gain [dB]: its sensitivity (−120 dBm,
             :class:`uram_sim.radio.scanner.ScannerConfig`) at the datasets' 0 dBm transmit power.
         nll_beta: β of the β-NLL (0: the paper's plain heteroscedastic NLL); see ``gaussian_nll``.
@@ -90,7 +91,7 @@ class TrainConfig:
     geometry_patch: int = 5
     geometry_keep: tuple[float, float] = (0.0, 1.0)
     input_noise_db: float = 2.0
-    floor_share: float = 0.0
+    floor_share: float = 0.5
     floor_gain_db: float = ScannerConfig().sensitivity_dbm  # at 0 dBm transmit power
     nll_beta: float = 0.5
     augment: bool = True
@@ -230,12 +231,29 @@ def _subset(maps: MapSet, keep: np.ndarray) -> MapSet:
     )
 
 
+ETA_GRID = np.exp(np.linspace(math.log(1e-3), math.log(100), 121))
+
+
+def fit_eta(err2: np.ndarray, epistemic: np.ndarray, aleatoric: np.ndarray) -> float:
+    """η for ``U = epistemic + η·aleatoric``: the value on :data:`ETA_GRID` whose Gaussian
+    intervals mean ± z·√U best cover the squared errors ``err2`` at every level (the lowest
+    :func:`calibration_error`).
+
+    Not the NLL's optimum: the errors have heavier tails than a Gaussian, so the η that
+    minimises the NLL widens the central intervals past their level (on the validation scenes
+    of the session-9 UNet, its 90 % interval covered 92.4 % and the calibration error was
+    0.058; at this criterion's η, 87.3 % and 0.007).
+    """
+    errors = [calibration_error(np.sqrt(err2 / (epistemic + eta * aleatoric))) for eta in ETA_GRID]
+    return float(ETA_GRID[int(np.argmin(errors))])
+
+
 @torch.no_grad()
 def calibrate_eta(
     model: BayesianUNet, maps: MapSet, cfg: TrainConfig, grid: Any, keep: float = VALIDATION_KEEP, seed: int = 1
 ) -> tuple[float, dict[str, float]]:
-    """η minimising the Gaussian NLL of validation errors under U = epistemic + η·aleatoric
-    (the validation settings: half the maps at ``keep`` i.i.d., half through a 1 km flight)."""
+    """η fitted (:func:`fit_eta`) on validation errors (the validation settings: half the maps
+    at ``keep`` i.i.d., half through a 1 km flight), with the resulting statistics."""
     rng = np.random.default_rng(seed)
     errs, epi, ale = [], [], []
     for i in range(len(maps.target)):
@@ -246,18 +264,35 @@ def calibrate_eta(
         epi.append(e[v].numpy())
         ale.append(a[v].numpy())
     err2, epi_v, ale_v = np.concatenate(errs), np.concatenate(epi), np.concatenate(ale)
-    etas = np.exp(np.linspace(math.log(1e-3), math.log(100), 121))
-    nll = [np.mean(0.5 * (err2 / (epi_v + eta * ale_v) + np.log(epi_v + eta * ale_v))) for eta in etas]
-    eta = float(etas[int(np.argmin(nll))])
-    u = epi_v + eta * ale_v
-    z = np.sqrt(err2 / u)
+    eta = fit_eta(err2, epi_v, ale_v)
+    z = np.sqrt(err2 / (epi_v + eta * ale_v))
     stats = {
         "eta": eta,
         "val_rmse": float(np.sqrt(err2.mean())),
-        "coverage90": float(np.mean(z <= 1.6449)),
-        "coverage50": float(np.mean(z <= 0.6745)),
+        "coverage90": interval_coverage(z, 0.9),
+        "coverage50": interval_coverage(z, 0.5),
+        "ece": calibration_error(z),
     }
     return eta, stats
+
+
+def recalibrate(model_path: str | Path, threads: int = 2) -> dict[str, Any]:
+    """Fit η of a trained ``model.pt`` again on its validation scenes (the training config
+    stored with it fixes the dataset, split, masks and seed) and rewrite it in place,
+    atomically; the weights are untouched. Returns the new statistics."""
+    from uram_sim.recon.bayes_unet import load_model
+
+    torch.set_num_threads(threads)
+    model, record = load_model(model_path)
+    if "train_config" not in record:
+        raise ValueError(f"{model_path}: no training config stored with the weights; train it again to calibrate it")
+    cfg = train_config_from_doc(record["train_config"])
+    maps, grid = load_maps(cfg.dataset)
+    train, val = split_validation(maps, cfg.val_fraction, cfg.seed)
+    eta, stats = calibrate_eta(model, val if len(val.target) else train, cfg, grid)
+    kept = {k: v for k, v in record.get("stats", {}).items() if k not in stats}
+    save_model(model, Path(model_path), eta, cfg, stats | kept)
+    return stats | kept
 
 
 def train_bayes_unet(cfg: TrainConfig, resume: bool = True, progress: bool = True) -> dict[str, Any]:
@@ -379,6 +414,18 @@ def _validate(model: BayesianUNet, val: MapSet, cfg: TrainConfig, grid: Any) -> 
 
 def _config_doc(cfg: TrainConfig) -> dict[str, Any]:
     return asdict(cfg)
+
+
+def train_config_from_doc(doc: dict[str, Any]) -> TrainConfig:
+    """The :class:`TrainConfig` a ``train_config.json`` (or a model's stored copy) describes;
+    settings added since it was written take their defaults, except ``floor_share``: a
+    config without it was trained uncensored."""
+    fields = {
+        k: tuple(v) if isinstance(v, list) else v
+        for k, v in doc.items()
+        if k in TrainConfig.__dataclass_fields__ and k != "unet"
+    }
+    return TrainConfig(**({"floor_share": 0.0} | fields), unet=UNetConfig.from_doc(doc["unet"]))
 
 
 def _read_log(path: Path) -> list[dict[str, Any]]:

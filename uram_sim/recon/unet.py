@@ -66,6 +66,18 @@ class UNetConfig:
     convs_per_stage: int = 1
     free_space: FreeSpaceConfig | None = None
 
+    @classmethod
+    def from_doc(cls, doc: dict) -> UNetConfig:
+        """From its ``asdict`` form as stored with weights or in ``train_config.json`` (lists
+        for tuples). Models saved before an option existed get what they were trained with:
+        plain inputs and one conv per stage."""
+        doc = {"fill_sigmas": (), "convs_per_stage": 1, **doc}
+        doc |= {"multipliers": tuple(doc["multipliers"]), "fill_sigmas": tuple(doc["fill_sigmas"])}
+        if doc.get("free_space") is not None:
+            prior = {k: tuple(v) if isinstance(v, list) else v for k, v in doc["free_space"].items()}
+            doc["free_space"] = FreeSpaceConfig(**prior)
+        return cls(**doc)
+
 
 class SparseFill(nn.Module):
     """Normalised convolution of sparse samples (Knutsson & Westin 1993), per layer and pooled
