@@ -413,8 +413,10 @@ def test_gp_dkl_pretrains_and_conditions_on_samples(tmp_path, fixture_maps):
     assert refit > pretrained
 
 
-@pytest.mark.parametrize("loss", ["reference", "nll"])
-def test_spectrum_surveying_trains_and_reconstructs(tmp_path, fixture_maps, loss):
+@pytest.mark.parametrize(
+    ("loss", "sampling"), [("reference", "curriculum"), ("nll", "curriculum"), ("reference", "per_batch")]
+)
+def test_spectrum_surveying_trains_and_reconstructs(tmp_path, fixture_maps, loss, sampling):
     from uram_sim.recon.spectrum_surveying import (
         SpectrumSurveyingNet,
         SSConfig,
@@ -430,7 +432,9 @@ def test_spectrum_surveying_trains_and_reconstructs(tmp_path, fixture_maps, loss
     # the input reaches the output through all 26 convolutions at initialisation (with
     # torch's default initialisation the two maps differed by ~1e-9 and training collapsed)
     assert (mean[0] - mean[1]).abs().mean() > 1e-3
-    cfg = SSConfig(layers=2, width=4, loss=loss, stages=((0.5, 2), (0.0, 1), (1.0, 1)), batch_size=4)
+    cfg = SSConfig(layers=2, width=4, loss=loss, stages=((0.5, 2), (0.0, 1), (1.0, 1)), batch_size=4, sampling=sampling)
+    with pytest.raises(ValueError, match="sampling must be one of"):
+        SSConfig(sampling="per-epoch")
     out = tmp_path / "ss"
     tcfg = TrainConfig(batch_size=4)
     short = replace(cfg, stages=((0.5, 2), (0.0, 1), (1.0, 0)))

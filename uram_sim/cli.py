@@ -402,7 +402,7 @@ def cmd_train_spectrum_surveying(args: argparse.Namespace) -> None:
     # the reference schedule's proportions: half joint (α = 0.5), a quarter μ only, a quarter σ only
     e = args.epochs
     stages = ((0.5, e // 2), (0.0, e // 4), (1.0, e - e // 2 - e // 4))
-    cfg = SSConfig(layers=maps.target.shape[1], loss=args.loss, width=args.width, stages=stages)
+    cfg = SSConfig(layers=maps.target.shape[1], loss=args.loss, width=args.width, stages=stages, sampling=args.sampling)
     net, log = train_spectrum_surveying(
         maps,
         grid,
@@ -710,8 +710,14 @@ def build_parser() -> argparse.ArgumentParser:
     tss.add_argument(
         "--floor-share",
         type=float,
-        default=0.0,
-        help="share of the maps censored at the scanner's -120 dB floor (shipped weights: 0; the UNet's default: 0.5)",
+        default=0.5,
+        help="share of the maps censored at the scanner's -120 dB floor, as for the UNet (0: none)",
+    )
+    tss.add_argument(
+        "--sampling",
+        choices=("per_batch", "curriculum"),
+        default="per_batch",
+        help="share of observed cells: drawn for each minibatch over the UNet's range, or the UNet's curriculum",
     )
     tss.add_argument("--restart", action="store_true", help="ignore an existing checkpoint")
     tss.set_defaults(func=cmd_train_spectrum_surveying)

@@ -30,6 +30,7 @@ from uram_sim.recon.registry import register_reconstructor
 from uram_sim.recon.storage import save_torch
 
 DEFAULT_MODEL = Path(__file__).resolve().parents[2] / "agents" / "spectrum_surveying" / "model.pt"
+SAMPLINGS = ("curriculum", "per_batch")
 
 
 @dataclass(frozen=True)
@@ -48,6 +49,12 @@ class SSConfig:
         max_grad_norm: Gradients are clipped to this norm. Without it a run on uram-150
             diverged at the start of the μ-only stage (loss 0.05 → 1162, and a collapsed
             network after it): a fresh Adam state's first steps are full-size.
+        sampling: How the share of observed cells is set for a minibatch: ``"per_batch"``
+            draws it for each minibatch, log-uniformly over the UNet trainer's range (2–20 %),
+            as the authors' datasets mix measurement counts in every stage;
+            ``"curriculum"`` follows the UNet's masking-ratio curriculum (20 % → 2 % over all
+            stages, so the σ-only stage sees only the sparse end). Trained on the curriculum,
+            the network got worse past about 5 % of the cells observed (the card).
     """
 
     layers: int = 4
@@ -58,6 +65,11 @@ class SSConfig:
     learning_rate: float = 3e-4
     batch_size: int = 64
     max_grad_norm: float = 1.0
+    sampling: str = "per_batch"
+
+    def __post_init__(self) -> None:
+        if self.sampling not in SAMPLINGS:
+            raise ValueError(f"sampling must be one of {SAMPLINGS}, got {self.sampling!r}")
 
 
 class SameConv2d(nn.Conv2d):
@@ -268,7 +280,11 @@ def train_spectrum_surveying(
                 for group in opt.param_groups:
                     group["lr"] = cfg.learning_rate * warm
                 idx = order[b * cfg.batch_size : (b + 1) * cfg.batch_size]
-                x, target, valid = make_inputs(train, idx, 1 - ratio, tcfg, grid, rng, augment=tcfg.augment)
+                keep = 1 - ratio
+                if cfg.sampling == "per_batch":
+                    sparse, dense = 1 - tcfg.mask_ratio[1], 1 - tcfg.mask_ratio[0]
+                    keep = math.exp(rng.uniform(math.log(sparse), math.log(dense)))
+                x, target, valid = make_inputs(train, idx, keep, tcfg, grid, rng, augment=tcfg.augment)
                 xs = ss_inputs(x, heights)
                 mean, std = net(xs)
                 if cfg.loss == "reference":
