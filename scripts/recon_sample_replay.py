@@ -58,8 +58,8 @@ def main() -> None:
         run_episode(env, planner, seed=int(ep["seed"]), episode=ep["id"])
         truth, valid, final = env.truth, env.scene.valid, env.observation
         if args.true_heights:
-            raster = rasterize_city(cuboid_city(env.scene.city).boxes, env.grid, supersample=1)
-            height = np.where(raster.mask, raster.height_m, 0.0).astype(np.float32)
+            # the height map the training maps and the offline benchmark's full geometry use
+            height = rasterize_city(cuboid_city(env.scene.city).boxes, env.grid).height_m.astype(np.float32)
             seen = np.ones(env.grid.shape, bool)
         else:
             height, seen = final.height_m, final.height_observed

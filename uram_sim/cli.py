@@ -307,6 +307,11 @@ def cmd_bench_radio(args: argparse.Namespace) -> None:
     _report(radio_benchmark_markdown(result), result, args.json_out)
 
 
+def _given(**settings: Any) -> dict[str, Any]:
+    """The settings given on the command line (not ``None``): the rest keep their config's default."""
+    return {name: value for name, value in settings.items() if value is not None}
+
+
 def cmd_train_recon(args: argparse.Namespace) -> None:
     from uram_sim.recon.free_space import FreeSpaceConfig
     from uram_sim.recon.train import TrainConfig, recalibrate, train_bayes_unet
@@ -329,8 +334,8 @@ def cmd_train_recon(args: argparse.Namespace) -> None:
         trajectory_mask_prob=args.trajectory_mask_prob,
         augment=not args.no_augment,
         nll_beta=args.nll_beta,
-        floor_share=args.floor_share,
         train_scenes=args.train_scenes,
+        **_given(floor_share=args.floor_share),
         unet=UNetConfig(
             width=args.width,
             fill_sigmas=() if args.no_fill else UNetConfig.fill_sigmas,
@@ -356,15 +361,7 @@ def cmd_bench_recon(args: argparse.Namespace) -> None:
         write_outputs,
     )
 
-    settings = {
-        name: value
-        for name, value in (
-            ("iid_fractions", args.iid),
-            ("trajectory_km", args.flight_km),
-            ("geometry_visible", args.geometry),
-        )
-        if value is not None
-    }
+    settings = _given(iid_fractions=args.iid, trajectory_km=args.flight_km, geometry_visible=args.geometry)
     cfg = OfflineBenchConfig(
         dataset=args.dataset,
         reconstructors=tuple(args.reconstructors.split(",")),
@@ -407,7 +404,7 @@ def cmd_train_spectrum_surveying(args: argparse.Namespace) -> None:
         maps,
         grid,
         cfg,
-        train_cfg=TrainConfig(floor_share=args.floor_share),
+        train_cfg=TrainConfig(**_given(floor_share=args.floor_share)),
         seed=args.seed,
         progress=True,
         out_dir=args.out_dir,
@@ -673,8 +670,8 @@ def build_parser() -> argparse.ArgumentParser:
     trec.add_argument(
         "--floor-share",
         type=float,
-        default=0.5,
-        help="share of the maps whose samples are censored at the scanner's -120 dB floor, as in closed loop (0: none)",
+        help="share of the maps whose samples are censored at the scanner's -120 dB floor, as in closed loop "
+        "(default 0.5; 0: none)",
     )
     trec.add_argument(
         "--train-scenes",
@@ -710,8 +707,7 @@ def build_parser() -> argparse.ArgumentParser:
     tss.add_argument(
         "--floor-share",
         type=float,
-        default=0.5,
-        help="share of the maps censored at the scanner's -120 dB floor, as for the UNet (0: none)",
+        help="share of the maps censored at the scanner's -120 dB floor (default: the UNet's, 0.5; 0: none)",
     )
     tss.add_argument(
         "--sampling",

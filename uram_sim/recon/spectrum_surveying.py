@@ -228,7 +228,7 @@ def train_spectrum_surveying(
     checkpoint (which must be of the same settings).
     """
     from uram_sim.fileio import atomic_write_csv
-    from uram_sim.recon.train import TrainConfig, make_inputs, split_validation
+    from uram_sim.recon.train import TrainConfig, curriculum_keep, make_inputs, split_validation
     from uram_sim.recon.unet import gaussian_nll
 
     cfg = config or SSConfig(layers=maps.target.shape[1])
@@ -270,7 +270,7 @@ def train_spectrum_surveying(
             if epoch < len(log):  # done before the checkpoint
                 epoch += 1
                 continue
-            ratio = tcfg.mask_ratio[0] + (tcfg.mask_ratio[1] - tcfg.mask_ratio[0]) * epoch / max(1, total_epochs - 1)
+            epoch_keep = curriculum_keep(tcfg.mask_ratio, epoch, total_epochs)
             order = rng.permutation(len(train.target))
             losses = []
             net.train()
@@ -280,8 +280,8 @@ def train_spectrum_surveying(
                 for group in opt.param_groups:
                     group["lr"] = cfg.learning_rate * warm
                 idx = order[b * cfg.batch_size : (b + 1) * cfg.batch_size]
-                keep = 1 - ratio
-                if cfg.sampling == "per_batch":
+                keep = epoch_keep
+                if cfg.sampling == "per_batch":  # log-uniform between the curriculum's two ends
                     sparse, dense = 1 - tcfg.mask_ratio[1], 1 - tcfg.mask_ratio[0]
                     keep = math.exp(rng.uniform(math.log(sparse), math.log(dense)))
                 x, target, valid = make_inputs(train, idx, keep, tcfg, grid, rng, augment=tcfg.augment)

@@ -193,6 +193,12 @@ def make_inputs(
     return x, torch.from_numpy(np.stack(targets)), torch.from_numpy(np.stack(valids).astype(np.float32))
 
 
+def curriculum_keep(mask_ratio: tuple[float, float], epoch: int, epochs: int) -> float:
+    """Share of the cells observed at ``epoch`` (0-based) of ``epochs``: the masking ratio
+    rises linearly from ``mask_ratio[0]`` to ``mask_ratio[1]`` (paper Algorithm 1)."""
+    return 1.0 - (mask_ratio[0] + (mask_ratio[1] - mask_ratio[0]) * epoch / max(1, epochs - 1))
+
+
 def _draw_scenes(scenes: list[str], count: int, seed: int) -> set[str]:
     """``count`` of the distinct scene ids, drawn by ``seed``."""
     return set(np.random.default_rng(seed).permutation(sorted(set(scenes)))[:count].tolist())
@@ -326,8 +332,7 @@ def train_bayes_unet(cfg: TrainConfig, resume: bool = True, progress: bool = Tru
     for epoch in tqdm(
         range(start_epoch, cfg.epochs), desc="train recon", disable=not progress, initial=start_epoch, total=cfg.epochs
     ):
-        ratio = cfg.mask_ratio[0] + (cfg.mask_ratio[1] - cfg.mask_ratio[0]) * epoch / max(1, cfg.epochs - 1)
-        keep = 1.0 - ratio
+        keep = curriculum_keep(cfg.mask_ratio, epoch, cfg.epochs)
         model.train()
         order = rng.permutation(len(train.target))
         losses = []
