@@ -164,22 +164,82 @@ def test_field_test_script_compares_the_tour_with_a_lawnmower_from_the_same_star
         assert tour["distance_m"] == pytest.approx(110.0) and mower["distance_m"] == pytest.approx(110.0)
 
 
-def test_a_store_flown_with_weights_named_by_a_spec_refuses_other_weights_at_that_path(tmp_path):
+def _lines(cfg):
+    return len((Path(cfg.out_dir) / "episodes.jsonl").read_text().splitlines())
+
+
+def _tiny_unet(tmp_path, epochs=1):
+    """A Bayesian UNet trained on the fixture for ``epochs``; returns its ``bayes_unet@`` spec."""
     from uram_sim.recon.train import TrainConfig, train_bayes_unet
     from uram_sim.recon.unet import UNetConfig
 
     agent = tmp_path / "agent"
-    train = TrainConfig(
-        dataset="fixture", out_dir=str(agent), epochs=1, batch_size=4, unet=UNetConfig(layers=2, width=8)
-    )
-    train_bayes_unet(train, progress=False)
-    spec = f"bayes_unet@{agent / 'model.pt'}"
-    cfg = _bench(tmp_path, reconstructors=(spec,), planners=("greedy",), budgets_km=(0.1,))
+    unet = UNetConfig(layers=2, width=8)
+    cfg = TrainConfig(dataset="fixture", out_dir=str(agent), epochs=epochs, batch_size=4, unet=unet)
+    train_bayes_unet(cfg, progress=False)
+    return f"bayes_unet@{agent / 'model.pt'}"
+
+
+def test_retrained_weights_fly_again_only_the_episodes_that_loaded_them(tmp_path):
+    spec = _tiny_unet(tmp_path)
+    cfg = _bench(tmp_path, reconstructors=(spec, "idw"), planners=("greedy",), budgets_km=(0.1,))
     summary = run_closed_loop(cfg, progress=False)
-    assert summary["episodes"] == 2 and {c["reconstructor"] for c in summary["cells"]} == {spec}
-    assert run_closed_loop(cfg, progress=False)["episodes"] == 2  # the same weights resume
-    train_bayes_unet(replace(train, epochs=2), progress=False)  # other weights at the same path
-    with pytest.raises(ValueError, match="spec_weights_sha256"):
-        run_closed_loop(cfg, progress=False)
+    assert summary["episodes"] == 4 and {c["reconstructor"] for c in summary["cells"]} == {spec, "idw"}
+    rows = {r["reconstructor"]: r for r in EpisodeStore(Path(cfg.out_dir) / "episodes.jsonl").rows()}
+    assert set(rows[spec]["weights_sha256"]) == {"reconstructor"} and rows["idw"]["weights_sha256"] == {}
+    assert run_closed_loop(cfg, progress=False)["episodes"] == 4 and _lines(cfg) == 4  # the same weights resume
+    before = {c["reconstructor"]: c["rmse_avg"] for c in summary["cells"]}
+    _tiny_unet(tmp_path, epochs=2)  # other weights at the same path (it resumes to epoch 2)
+    again = run_closed_loop(cfg, progress=False)
+    assert again["episodes"] == 4 and _lines(cfg) == 6  # the UNet's two episodes flown again, not IDW's
+    after = {c["reconstructor"]: c["rmse_avg"] for c in again["cells"]}
+    assert after["idw"] == before["idw"]
+    flown = [r["weights_sha256"] for r in EpisodeStore(Path(cfg.out_dir) / "episodes.jsonl").rows()]
+    assert flown[-1] != rows[spec]["weights_sha256"] and flown[-1]["reconstructor"] == flown[-2]["reconstructor"]
     with pytest.raises(FileNotFoundError, match="no weights at"):
         run_closed_loop(replace(cfg, reconstructors=(f"bayes_unet@{tmp_path / 'none.pt'}",)), progress=False)
+
+
+def test_a_store_made_before_rows_carried_weights_keeps_what_its_stamp_still_vouches_for(tmp_path):
+    import hashlib
+
+    from uram_sim.bench.closed_loop import legacy_agents_digest
+
+    spec = _tiny_unet(tmp_path)
+    agent = tmp_path / "agent"
+    cfg = _bench(tmp_path, reconstructors=("idw", spec), planners=("greedy",), budgets_km=(0.1,))
+    run_closed_loop(cfg, progress=False)
+    out = Path(cfg.out_dir)
+    store, config = out / "episodes.jsonl", out / "config.json"
+    spec_sha256 = hashlib.sha256((agent / "model.pt").read_bytes()).hexdigest()
+
+    def make_legacy(agents_sha256):  # rows without weights; agents/ as a whole and the spec's file in the stamp
+        rows = [{k: v for k, v in r.items() if k != "weights_sha256"} for r in EpisodeStore(store).rows()[:4]]
+        store.write_text("".join(json.dumps(r) + "\n" for r in rows))
+        doc = json.loads(config.read_text())
+        doc["stamp"] |= {"agents_sha256": agents_sha256, "spec_weights_sha256": {spec: spec_sha256}}
+        config.write_text(json.dumps(doc))
+
+    make_legacy(legacy_agents_digest())
+    assert run_closed_loop(cfg, progress=False)["episodes"] == 4 and _lines(cfg) == 4  # all adopted
+    assert "agents_sha256" in json.loads(config.read_text())["stamp"]  # still judged by it next time
+    make_legacy("0" * 64)  # the agents changed since: only the UNet's episodes are flown again
+    assert run_closed_loop(cfg, progress=False)["episodes"] == 4 and _lines(cfg) == 6
+
+
+def test_registries_name_the_weights_a_part_loads(tmp_path):
+    from uram_sim.policy.planner import DEFAULT_POLICY
+    from uram_sim.recon.bayes_unet import DEFAULT_MODEL
+    from uram_sim.recon.registry import RECONSTRUCTORS, reconstructor_weights_file
+
+    assert reconstructor_weights_file("bayes_unet") == DEFAULT_MODEL
+    assert reconstructor_weights_file(f"bayes_unet@{tmp_path / 'm.pt'}") == tmp_path / "m.pt"
+    assert reconstructor_weights_file("idw") is None
+    from uram_sim.planning.planners import PLANNERS
+
+    assert PLANNERS.weights_file("ppo") == DEFAULT_POLICY and PLANNERS.weights_file("greedy") is None
+    assert PLANNERS.weights_file("ppo", path="other.zip") == Path("other.zip")
+    with pytest.raises(ValueError, match="takes no argument 'weights'"):
+        RECONSTRUCTORS.register("broken", weights_arg="weights")(lambda model_path=None: None)
+    with pytest.raises(KeyError, match="no reconstructor named 'nope'"):
+        RECONSTRUCTORS.weights_file("nope")

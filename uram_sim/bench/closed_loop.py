@@ -3,7 +3,10 @@
 Every (planner, reconstructor, budget) cell flies the same fixed episodes of the dataset
 manifest (evaluation scenes × transmitters, each with its start pose and seed), each one
 in MuJoCo by default. One row per episode goes to ``episodes.jsonl`` as soon as the episode
-ends, so an interrupted run continues where it stopped (a torn last line is ignored). The
+ends, so an interrupted run continues where it stopped (a torn last line is ignored). Each
+row keeps the SHA-256 of the trained weights its episode loaded (:func:`task_weights`), so a
+rerun after an agent is retrained flies again only that agent's episodes; a store refuses
+outright to mix episodes flown with other environment, scene or planner settings. The
 reports are rewritten from that store at the end:
 
 - ``episodes.csv``: one row per episode;
@@ -17,6 +20,7 @@ reports are rewritten from that store at the end:
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import io
 import json
@@ -37,10 +41,10 @@ from uram_sim.envs.radio_mapping import RadioMappingConfig, RadioMappingEnv, sce
 from uram_sim.envs.rollout import run_episode
 from uram_sim.fileio import atomic_write_bytes, atomic_write_csv, atomic_write_text
 from uram_sim.parallel import run_tasks
-from uram_sim.planning.planners import make_planner
+from uram_sim.planning.planners import PLANNERS, make_planner
 from uram_sim.radio.dataset import dataset_dir, load_manifest
 from uram_sim.radio.field import CLIP_DB
-from uram_sim.recon.registry import parse_spec
+from uram_sim.recon.registry import parse_spec, reconstructor_weights_file
 from uram_sim.recon.unet import native_bf16
 
 AGENTS_DIR = Path(__file__).resolve().parents[2] / "agents"
@@ -205,9 +209,14 @@ def _init_worker(threads: int) -> None:
 
 
 def run_task(
-    base: RadioMappingConfig, task: Task, threads: int, planner_kwargs: dict[str, Any] | None = None
+    base: RadioMappingConfig,
+    task: Task,
+    threads: int,
+    planner_kwargs: dict[str, Any] | None = None,
+    weights_sha256: dict[str, str] | None = None,
 ) -> dict[str, Any]:
-    """Fly one task's episode (in a worker; environments and planners are cached per process)."""
+    """Fly one task's episode (in a worker; environments and planners are cached per process);
+    ``weights_sha256`` (:func:`task_weights`) is stored with the row."""
     _init_worker(threads)
     cfg = replace(base, split="eval", budget_km=task.budget_km, reconstructor=task.reconstructor)
     key = repr(cfg)  # the whole config: a process may serve several runs
@@ -219,12 +228,48 @@ def run_task(
     result = run_episode(_ENVS[key], _PLANNERS[planner_key], seed=task.seed, episode=task.episode)
     if len(_ENVS) > 8:  # keep a worker's memory bounded when a run has many cells
         _ENVS.pop(next(iter(_ENVS))).close()
-    return {"key": task.key} | result.row() | {"planner": task.planner}  # the name the table is keyed by
+    row = {"key": task.key} | result.row() | {"planner": task.planner}  # the name the table is keyed by
+    return row | {"weights_sha256": weights_sha256 or {}}
 
 
-def agents_digest(root: Path = AGENTS_DIR) -> str:
-    """SHA-256 over the shipped agents' weights (``agents/*/model.*``): a store's episodes
-    are only comparable with episodes flown by the same weights."""
+def task_weights(task: Task, env: RadioMappingConfig, planner_kwargs: dict[str, Any]) -> dict[str, str]:
+    """SHA-256 of the trained weights an episode of ``task`` loads, by role (``reconstructor``,
+    ``planner``; a part without weights has no entry). Each row of the store keeps these, so a
+    retrained agent invalidates only the episodes it took part in.
+
+    Raises:
+        FileNotFoundError: a weights file is missing; the message names the part.
+    """
+    files = {
+        "reconstructor": reconstructor_weights_file(task.reconstructor, **env.reconstructor_kwargs),
+        "planner": PLANNERS.weights_file(task.planner, **planner_kwargs),
+    }
+    digests = {}
+    for role, path in files.items():
+        if path is None:
+            continue
+        if not path.is_file():
+            part = task.reconstructor if role == "reconstructor" else task.planner
+            raise FileNotFoundError(f"{part!r}: no weights at {path}; train them or fix the path")
+        digests[role] = _file_digest(*_file_key(path))
+    return digests
+
+
+def _file_key(path: Path) -> tuple[Path, int, int]:
+    stat = path.stat()
+    return path.resolve(), stat.st_mtime_ns, stat.st_size
+
+
+@functools.lru_cache(maxsize=64)
+def _file_digest(path: Path, mtime_ns: int, size: int) -> str:
+    # keyed by modification time and size (:func:`_file_key`), so a file rewritten during a
+    # session is hashed again
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def legacy_agents_digest(root: Path = AGENTS_DIR) -> str:
+    """SHA-256 over every shipped agent's weights (``agents/*/model.*``): what stores made
+    before :func:`task_weights` stamped as a whole. Their rows are adopted when it still matches."""
     h = hashlib.sha256()
     for path in sorted(root.glob("*/model.*")):
         h.update(path.relative_to(root).as_posix().encode())
@@ -232,51 +277,82 @@ def agents_digest(root: Path = AGENTS_DIR) -> str:
     return h.hexdigest()
 
 
-def spec_weights_digest(specs: tuple[str, ...]) -> dict[str, str]:
-    """SHA-256 of the weights each ``name@path`` spec names (see
-    :func:`~uram_sim.recon.registry.make_reconstructor`): weights outside ``agents/`` are
-    not in :func:`agents_digest`, and a store keyed by the spec must notice when they change."""
-    digests = {}
-    for spec in specs:
-        _, path = parse_spec(spec)
-        if path:
-            p = Path(path)
-            if not p.is_file():
-                raise FileNotFoundError(f"{spec!r}: no weights at {p}; train them or fix the path after '@'")
-            digests[spec] = hashlib.sha256(p.read_bytes()).hexdigest()
-    return digests
+# stamp entries of stores made before each row carried its weights (see :func:`_store_rows`)
+_LEGACY_STAMP_KEYS = ("agents_sha256", "spec_weights_sha256")
 
 
-def _check_stamp(out: Path, stamp: dict[str, Any], has_rows: bool) -> None:
-    """Refuse to add to a store whose episodes were flown with other settings or weights."""
+def _check_stamp(out: Path, stamp: dict[str, Any], has_rows: bool) -> dict[str, Any] | None:
+    """Refuse to add to a store whose episodes were flown with other settings; returns the
+    store's previous stamp (``None`` for a new store)."""
     path = out / "config.json"
     if not has_rows or not path.is_file():
-        return
+        return None
     previous = json.loads(path.read_text(encoding="utf-8")).get("stamp")
+    if previous is None:
+        return None
     now = json.loads(json.dumps(stamp, default=str))  # the types the file holds
-    if previous is not None and previous != now:
-        changed = sorted(k for k in now if previous.get(k) != now[k])
+    changed = sorted(k for k in now if previous.get(k) != now[k])
+    if changed:
         raise ValueError(
             f"{out}/ holds episodes flown with other {' and '.join(changed)} than this run's; "
             "give this run another --out-dir, or delete that folder to fly everything again"
         )
+    return previous
+
+
+def _store_rows(
+    rows: list[dict[str, Any]], weights: dict[str, dict[str, str]], previous: dict[str, Any] | None
+) -> tuple[dict[str, dict[str, Any]], int]:
+    """The store's rows still valid for this run's tasks, by key (the last one flown wins),
+    and how many were flown with other weights than the tasks load now.
+
+    A row made before rows carried their weights is taken as flown with the weights its
+    store's stamp digested as a whole: valid when that digest still matches, or when its
+    task loads no weights at all.
+    """
+    legacy_current = False
+    if previous is not None and "agents_sha256" in previous:
+        specs = previous.get("spec_weights_sha256", {})
+        legacy_current = previous["agents_sha256"] == legacy_agents_digest() and all(
+            Path(path).is_file() and _file_digest(*_file_key(Path(path))) == specs[spec]
+            for spec in specs
+            if (path := parse_spec(spec)[1])
+        )
+    valid: dict[str, dict[str, Any]] = {}
+    stale = set()
+    for row in rows:
+        key = row["key"]
+        if key not in weights:
+            continue
+        flown = row.get("weights_sha256")
+        if flown is None:
+            flown = weights[key] if legacy_current else {}
+        if flown == weights[key]:
+            valid[key] = row
+            stale.discard(key)
+        elif key not in valid:
+            stale.add(key)
+    return valid, len(stale)
 
 
 def run_closed_loop(cfg: ClosedLoopConfig, progress: bool = True) -> dict[str, Any]:
-    """Fly every pending episode, then rewrite the reports; returns the summary."""
+    """Fly every pending episode, then rewrite the reports; returns the summary.
+
+    An episode is pending when the store has no row for it flown with the weights it loads
+    now (:func:`task_weights`): after one agent is retrained, a rerun in the same folder flies
+    again only the episodes that agent took part in.
+    """
     out = Path(cfg.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     store = EpisodeStore(out / "episodes.jsonl")
     store.repair()
     tasks = plan_tasks(cfg)
-    done = {r["key"] for r in store.rows()}
-    pending = [t for t in tasks if t.key not in done]
     env = replace(cfg.env, dataset=cfg.dataset)
+    weights = {t.key: task_weights(t, env, cfg.planner_kwargs.get(t.planner, {})) for t in tasks}
     stamp = {
         "env": asdict(env),
         "scene": asdict(scene_config(env.camera)),
         "planner_kwargs": cfg.planner_kwargs,
-        "agents_sha256": agents_digest(),
         # the Bayesian UNet runs in bfloat16 where the CPU has it in hardware
         "native_bf16": native_bf16(),
         # 2: the reconstructor is reseeded from the episode's seed at reset; under 1 the MC
@@ -284,22 +360,27 @@ def run_closed_loop(cfg: ClosedLoopConfig, progress: bool = True) -> dict[str, A
         # the episodes that worker had flown before it
         "episode_rng_version": EPISODE_RNG_VERSION,
     }
-    if spec_weights := spec_weights_digest(cfg.reconstructors):
-        # only where a spec names weights, so stores flown with registered names keep their stamp
-        stamp["spec_weights_sha256"] = spec_weights
-    _check_stamp(out, stamp, has_rows=bool(done))
-    doc = asdict(cfg) | {"env": asdict(env), "stamp": stamp}
+    stored = store.rows()
+    previous = _check_stamp(out, stamp, has_rows=bool(stored))
+    valid, stale = _store_rows(stored, weights, previous)
+    pending = [t for t in tasks if t.key not in valid]
+    if stale and progress:
+        print(f"closed loop: {stale} episodes in {out}/ were flown with other weights; flying them again")
+    # a store made before rows carried their weights keeps its old stamp's entries, so that
+    # its rows are still judged by them (see _store_rows)
+    legacy = {k: previous[k] for k in _LEGACY_STAMP_KEYS if previous and k in previous}
+    doc = asdict(cfg) | {"env": asdict(env), "stamp": stamp | legacy}
     atomic_write_text(out / "config.json", json.dumps(doc, indent=1, default=str) + "\n")
     bar = tqdm(total=len(tasks), initial=len(tasks) - len(pending), desc="closed loop", disable=not progress)
     t0 = time.perf_counter()
-    work = [(env, t, cfg.threads, cfg.planner_kwargs.get(t.planner, {})) for t in pending]
+    work = [(env, t, cfg.threads, cfg.planner_kwargs.get(t.planner, {}), weights[t.key]) for t in pending]
     for row in run_tasks(run_task, work, executor=cfg.executor, workers=cfg.workers):
         store.append(row)
+        valid[row["key"]] = row
         bar.update(1)
         bar.set_postfix_str(f"{row['planner']}/{row['reconstructor']}/{row['budget_km']:g} km rmse {row['rmse']:.4f}")
     bar.close()
-    wanted = {t.key for t in tasks}
-    rows = [r for r in store.rows() if r["key"] in wanted]
+    rows = [valid[t.key] for t in tasks if t.key in valid]
     summary = write_reports(out, rows, cfg)
     summary["wall_s_this_run"] = round(time.perf_counter() - t0, 1)
     return summary
@@ -375,7 +456,7 @@ def write_reports(out: Path, rows: list[dict[str, Any]], cfg: ClosedLoopConfig) 
         reference=cfg.planners[0],
         count_key="episodes",
     )
-    flat = [{k: v for k, v in r.items() if not isinstance(v, list)} for r in rows]
+    flat = [{k: v for k, v in r.items() if not isinstance(v, (list, dict))} for r in rows]
     atomic_write_csv(out / "episodes.csv", flat)
     atomic_write_csv(out / "cells.csv", cells)
     summary = {

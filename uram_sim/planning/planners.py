@@ -257,9 +257,11 @@ PLANNERS.register("field_tour")(lambda **kw: field_test_planner("uncertainty_tou
 PLANNERS.register("field_lawnmower")(lambda **kw: field_test_planner("lawnmower", **kw))
 
 
-def register_planner(name: str) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
-    """Class decorator (or decorator of a factory) that registers a planner under ``name``."""
-    return PLANNERS.register(name)
+def register_planner(name: str, weights_arg: str | None = None) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
+    """Class decorator (or decorator of a factory) that registers a planner under ``name``;
+    ``weights_arg`` names its argument holding a trained weights file (``path`` for the
+    policy; see :meth:`~uram_sim.registry.Registry.register`)."""
+    return PLANNERS.register(name, weights_arg)
 
 
 def available_planners() -> list[str]:

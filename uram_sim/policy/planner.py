@@ -28,7 +28,7 @@ def load_policy(path: str | Path) -> Any:
     return PPO.load(p, device="cpu")
 
 
-@register_planner("ppo")
+@register_planner("ppo", weights_arg="path")
 @dataclass
 class PolicyPlanner:
     """The transformer PPO policy (paper §IV) reading the environment's observation.

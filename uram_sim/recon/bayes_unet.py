@@ -31,7 +31,7 @@ def load_model(path: str | Path) -> tuple[BayesianUNet, dict]:
     return model, record
 
 
-@register_reconstructor("bayes_unet")
+@register_reconstructor("bayes_unet", weights_arg="model_path")
 class BayesUNetReconstructor:
     """MC-dropout Bayesian UNet (paper §III): ``samples`` passes in one batch.
 

@@ -176,7 +176,7 @@ def save_gp_dkl(model: GPDKL, path: str | Path, stats: dict[str, Any] | None = N
     save_torch({"state_dict": model.state_dict(), "config": asdict(model.config), "stats": stats or {}}, path)
 
 
-@register_reconstructor("gp_dkl")
+@register_reconstructor("gp_dkl", weights_arg="model_path")
 class GPDKLReconstructor:
     """GP-DKL conditioned on the episode's observed cells.
 

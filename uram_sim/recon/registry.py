@@ -16,6 +16,7 @@ A user adds their own in a few lines::
 from __future__ import annotations
 
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
 from uram_sim.recon.belief import Belief, Observation
@@ -44,9 +45,13 @@ def _load_builtins() -> None:
 RECONSTRUCTORS = Registry("reconstructor", _load_builtins)
 
 
-def register_reconstructor(name: str) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
-    """Class decorator (or decorator of a factory) that registers a reconstructor under ``name``."""
-    return RECONSTRUCTORS.register(name)
+def register_reconstructor(
+    name: str, weights_arg: str | None = None
+) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
+    """Class decorator (or decorator of a factory) that registers a reconstructor under ``name``;
+    ``weights_arg`` names its argument holding a trained weights file (``model_path`` for the
+    built-in networks; see :meth:`~uram_sim.registry.Registry.register`)."""
+    return RECONSTRUCTORS.register(name, weights_arg)
 
 
 def available_reconstructors() -> list[str]:
@@ -67,6 +72,14 @@ def make_reconstructor(spec: str, **kwargs: Any) -> Reconstructor:
     if model_path:
         kwargs = {"model_path": model_path, **kwargs}
     return RECONSTRUCTORS.make(name, **kwargs)
+
+
+def reconstructor_weights_file(spec: str, **kwargs: Any) -> Path | None:
+    """The weights file the reconstructor a spec names loads (``None``: it has none)."""
+    name, model_path = parse_spec(spec)
+    if model_path:
+        kwargs = {"model_path": model_path, **kwargs}
+    return RECONSTRUCTORS.weights_file(name, **kwargs)
 
 
 def parse_spec(spec: str) -> tuple[str, str | None]:

@@ -340,7 +340,7 @@ def save_spectrum_surveying(net: SpectrumSurveyingNet, path: str | Path, stats: 
     save_torch({"state_dict": net.state_dict(), "config": asdict(net.config), "stats": stats or {}}, path)
 
 
-@register_reconstructor("spectrum_surveying")
+@register_reconstructor("spectrum_surveying", weights_arg="model_path")
 class SpectrumSurveyingReconstructor:
     """The trained Spectrum Surveying network: one deterministic pass, variance σ²."""
 
