@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import load_script
 
 from uram_sim.bench.closed_loop import ClosedLoopConfig, EpisodeStore, markdown_table, plan_tasks, run_closed_loop
 from uram_sim.envs import RadioMappingConfig, RadioMappingEnv
@@ -145,12 +146,7 @@ def test_planner_registry_lists_the_policy_and_explains_a_missing_one(tmp_path):
 
 
 def test_field_test_script_compares_the_tour_with_a_lawnmower_from_the_same_start(tmp_path):
-    import importlib.util
-
-    path = Path(__file__).resolve().parents[1] / "scripts" / "field_test.py"
-    spec = importlib.util.spec_from_file_location("field_test", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    module = load_script("field_test")
     argv = ["--dataset", "fixture", "--reconstructor", "idw", "--initial-m", "50", "--refine-m", "60"]
     assert module.main([*argv, "--flight-mode", "kinematic", "--workers", "1", "--out-dir", str(tmp_path)]) == 0
     summary = json.loads((tmp_path / "field_test.json").read_text())

@@ -4,6 +4,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from conftest import load_script
 from shapely.geometry import box
 
 from uram_sim.city import Building, City, GridSpec, ProceduralCityConfig, generate_city
@@ -248,3 +249,24 @@ def test_scattering_coefficient_reaches_the_materials(tmp_path):
         "itu_brick": pytest.approx(0.3),
         "itu_very_dry_ground": pytest.approx(0.3),
     }
+
+
+def test_truth_noise_script_compares_two_traces_in_the_benchmarks_unit():
+    module = load_script("truth_noise_floor")
+    stored = np.full((4, 5, 5), -90.0)
+    valid = np.ones(stored.shape, bool)
+    valid[:, 0, 0] = False
+    assert module.compare(stored, stored.copy(), valid)["rmse_pair"] == 0.0
+    again = stored.copy()
+    again[0, 1, 1] = -np.inf  # a flip: no ray in one trace, which counts at the 150 dB clip
+    again[0, 0, 0] = -np.inf  # outside the valid cells: ignored
+    again[1, 2, 2] = -87.0  # 3 dB on a cell both reach
+    got = module.compare(stored, again, valid)
+    n = valid.sum()
+    assert got["valid_cells"] == n and got["flip_share"] == pytest.approx(1 / n)
+    sq = (60 / 150) ** 2 + (3 / 150) ** 2
+    assert got["rmse_pair"] == pytest.approx(np.sqrt(sq / n)) and got["sigma"] == pytest.approx(
+        got["rmse_pair"] / np.sqrt(2)
+    )
+    assert got["flip_sq_share"] == pytest.approx((60 / 150) ** 2 / sq)
+    assert got["sigma_db_reached"] == pytest.approx(np.sqrt(9 / (n - 1)) / np.sqrt(2))
