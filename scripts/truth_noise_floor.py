@@ -66,7 +66,7 @@ FIELDS = [
 ]
 
 
-def test_field_index(manifest: dict, splits: tuple[str, ...] = ("rl", "eval")) -> list[tuple[dict, int]]:
+def benchmark_field_index(manifest: dict, splits: tuple[str, ...] = ("rl", "eval")) -> list[tuple[dict, int]]:
     """(scene, transmitter) of every field in the order the offline benchmark loads them."""
     return [(s, t) for s in manifest["scenes"] if s["split"] in splits and s.get("sha256") for t in range(s["tx_done"])]
 
@@ -84,7 +84,9 @@ def compare(stored_db: np.ndarray, again_db: np.ndarray, valid: np.ndarray) -> d
         "valid_cells": int(a.size),
         "rmse_pair": pair,
         "sigma": pair / math.sqrt(2),
-        "sigma_db_reached": float(np.sqrt(((stored_db[valid] - again_db[valid])[both] ** 2).mean()) / math.sqrt(2)),
+        "sigma_db_reached": float(
+            np.sqrt(((stored_db[valid][both] - again_db[valid][both]) ** 2).mean()) / math.sqrt(2)
+        ),
         "flip_share": float(flips.mean()),
         "flip_sq_share": float(sq[flips].sum() / max(sq.sum(), 1e-30)),
     }
@@ -106,12 +108,17 @@ def main(argv: list[str] | None = None) -> int:
         "traced in one go): 'built' measures the stored field's own Monte Carlo noise",
     )
     p.add_argument("--only-split", choices=("rl", "eval"), help="of the picked fields, trace only this split's")
+    p.add_argument(
+        "--bench-rows",
+        help="a `uram-sim bench recon` rows.csv on the same fields: the summary then gives each "
+        "reconstructor's RMSE with the truth's noise taken out (√(RMSE² − σ²) per field)",
+    )
     args = p.parse_args(argv)
 
     folder = dataset_dir(args.dataset)
     manifest = load_manifest(folder)
     grid = grid_from_doc(manifest["grid"])
-    index = test_field_index(manifest)
+    index = benchmark_field_index(manifest)
     picked = [i for i in benchmark_fields(len(index), args.max_maps) if args.only_split in (None, index[i][0]["split"])]
     out = Path(args.out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -130,14 +137,18 @@ def main(argv: list[str] | None = None) -> int:
             continue
         scene, t = index[i]
         radio = replace(base, samples_per_tx=scene["samples_per_tx"], runs=scene["runs"])
-        tracer = tracers.setdefault(radio, SionnaTracer(radio))
+        if radio not in tracers:  # one per ray budget: Sionna's kernels stay warm across fields
+            tracers[radio] = SionnaTracer(radio)
         city = load_city(folder / scene["city"])
         stored = load_shard(folder / scene["shard"], scene["sha256"])
         t0 = time.perf_counter()
-        first = t - t % radio.tx_per_call if args.trace_as == "built" else t
-        last = min(first + radio.tx_per_call, stored.num_tx) if args.trace_as == "built" else t + 1
+        if args.trace_as == "built":  # the build traced each scene's transmitters tx_per_call at a time
+            first = t - t % radio.tx_per_call
+            last = min(first + radio.tx_per_call, stored.num_tx)
+        else:
+            first, last = t, t + 1
         seed = scene["seed"] + SEED_OFFSET + t
-        again = tracer.trace(city, stored.tx_positions_m[first:last], grid, seed=seed).gain_db[t - first]
+        again = tracers[radio].trace(city, stored.tx_positions_m[first:last], grid, seed=seed).gain_db[t - first]
         atomic_write_bytes(out / "traces" / f"field{i:03d}.npz", _npz(stored=stored.gain_db[t], again=again))
         row = {
             "field": i,
@@ -156,7 +167,7 @@ def main(argv: list[str] | None = None) -> int:
             f"σ {row['sigma']:.4f}, flips {row['flip_share']:.2%} of cells, {row['seconds']:.0f} s",
             flush=True,
         )
-    write_summary(out, picked, args.trace_as, args.max_maps)
+    write_summary(out, picked, args.trace_as, args.max_maps, args.bench_rows)
     return 0
 
 
@@ -166,7 +177,7 @@ def _npz(**arrays: np.ndarray) -> bytes:
     return buf.getvalue()
 
 
-def write_summary(out: Path, picked: list[int], trace_as: str, max_maps: int) -> None:
+def write_summary(out: Path, picked: list[int], trace_as: str, max_maps: int, bench_rows: str | None = None) -> None:
     rows = [r for r in csv.DictReader((out / "fields.csv").open()) if int(r["field"]) in picked]
     if not rows:
         print("no field traced", file=sys.stderr)
@@ -204,6 +215,8 @@ def write_summary(out: Path, picked: list[int], trace_as: str, max_maps: int) ->
             f"{float(r['sigma']):.4f} | {float(r['sigma_db_reached']):.2f} | {float(r['flip_share']):.2%} | "
             f"{float(r['flip_sq_share']):.0%} | {float(r['seconds']):.0f} |"
         )
+    if bench_rows:
+        lines += noise_removed(bench_rows, {int(r["field"]): float(r["sigma"]) for r in rows})
     atomic_write_text(out / "summary.md", "\n".join(lines) + "\n")
     atomic_write_text(
         out / "summary.json",
@@ -211,6 +224,33 @@ def write_summary(out: Path, picked: list[int], trace_as: str, max_maps: int) ->
         + "\n",
     )
     print(f"σ = {per_field:.4f} over {len(rows)} fields; {out / 'summary.md'}")
+
+
+def noise_removed(bench_rows: str, sigma: dict[int, float]) -> list[str]:
+    """Markdown lines: each reconstructor's mean RMSE per benchmark setting over the traced
+    fields, as scored and with each field's σ² taken out of its squared error."""
+    groups: dict[tuple[str, str, str, str], dict[int, float]] = {}
+    with Path(bench_rows).open(encoding="utf-8") as f:
+        scored = list(csv.DictReader(f))
+    for r in scored:
+        if int(r["map"]) in sigma:
+            key = (r["mask"], r["amount"], r["geometry_visible"], r["reconstructor"])
+            groups.setdefault(key, {})[int(r["map"])] = float(r["rmse"])
+    if not groups:
+        raise ValueError(f"{bench_rows} scores none of the traced fields; run `bench recon` with the same --max-maps")
+    lines = [
+        f"\n## RMSE with the truth's noise taken out (`{bench_rows}`)\n",
+        "| mask | amount | geometry | reconstructor | fields | RMSE | √(RMSE² − σ²) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for (mask, amount, geometry, rec), by_field in sorted(groups.items()):
+        e = np.array(list(by_field.values()))
+        s2 = np.array([sigma[i] ** 2 for i in by_field])
+        lines.append(
+            f"| {mask} | {float(amount):g} | {float(geometry):.0%} | {rec} | {len(e)} | {e.mean():.4f} | "
+            f"{np.sqrt(np.maximum(e**2 - s2, 0)).mean():.4f} |"
+        )
+    return lines
 
 
 if __name__ == "__main__":

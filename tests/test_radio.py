@@ -270,3 +270,16 @@ def test_truth_noise_script_compares_two_traces_in_the_benchmarks_unit():
     )
     assert got["flip_sq_share"] == pytest.approx((60 / 150) ** 2 / sq)
     assert got["sigma_db_reached"] == pytest.approx(np.sqrt(9 / (n - 1)) / np.sqrt(2))
+
+
+def test_truth_noise_script_takes_each_fields_noise_out_of_a_benchmark_rmse(tmp_path):
+    module = load_script("truth_noise_floor")
+    rows = tmp_path / "rows.csv"
+    rows.write_text(
+        "map,mask,amount,geometry_visible,reconstructor,rmse\n"
+        "3,iid,0.02,1.0,gp,0.05\n7,iid,0.02,1.0,gp,0.10\n9,iid,0.02,1.0,gp,0.50\n"
+    )
+    lines = module.noise_removed(str(rows), {3: 0.03, 7: 0.06})  # field 9 was not traced
+    assert lines[-1] == "| iid | 0.02 | 100% | gp | 2 | 0.0750 | 0.0600 |"  # √(0.05² − 0.03²) = 0.04, 0.08
+    with pytest.raises(ValueError, match="scores none of the traced fields"):
+        module.noise_removed(str(rows), {1: 0.01})

@@ -209,14 +209,9 @@ def _init_worker(threads: int) -> None:
 
 
 def run_task(
-    base: RadioMappingConfig,
-    task: Task,
-    threads: int,
-    planner_kwargs: dict[str, Any] | None = None,
-    weights_sha256: dict[str, str] | None = None,
+    base: RadioMappingConfig, task: Task, threads: int, planner_kwargs: dict[str, Any] | None = None
 ) -> dict[str, Any]:
-    """Fly one task's episode (in a worker; environments and planners are cached per process);
-    ``weights_sha256`` (:func:`task_weights`) is stored with the row."""
+    """Fly one task's episode (in a worker; environments and planners are cached per process)."""
     _init_worker(threads)
     cfg = replace(base, split="eval", budget_km=task.budget_km, reconstructor=task.reconstructor)
     key = repr(cfg)  # the whole config: a process may serve several runs
@@ -228,8 +223,7 @@ def run_task(
     result = run_episode(_ENVS[key], _PLANNERS[planner_key], seed=task.seed, episode=task.episode)
     if len(_ENVS) > 8:  # keep a worker's memory bounded when a run has many cells
         _ENVS.pop(next(iter(_ENVS))).close()
-    row = {"key": task.key} | result.row() | {"planner": task.planner}  # the name the table is keyed by
-    return row | {"weights_sha256": weights_sha256 or {}}
+    return {"key": task.key} | result.row() | {"planner": task.planner}  # the name the table is keyed by
 
 
 def task_weights(task: Task, env: RadioMappingConfig, planner_kwargs: dict[str, Any]) -> dict[str, str]:
@@ -251,19 +245,18 @@ def task_weights(task: Task, env: RadioMappingConfig, planner_kwargs: dict[str, 
         if not path.is_file():
             part = task.reconstructor if role == "reconstructor" else task.planner
             raise FileNotFoundError(f"{part!r}: no weights at {path}; train them or fix the path")
-        digests[role] = _file_digest(*_file_key(path))
+        digests[role] = _file_sha256(path)
     return digests
 
 
-def _file_key(path: Path) -> tuple[Path, int, int]:
+def _file_sha256(path: Path) -> str:
     stat = path.stat()
-    return path.resolve(), stat.st_mtime_ns, stat.st_size
+    # cached by modification time and size, so a file rewritten during a session is hashed again
+    return _cached_sha256(path.resolve(), stat.st_mtime_ns, stat.st_size)
 
 
 @functools.lru_cache(maxsize=64)
-def _file_digest(path: Path, mtime_ns: int, size: int) -> str:
-    # keyed by modification time and size (:func:`_file_key`), so a file rewritten during a
-    # session is hashed again
+def _cached_sha256(path: Path, mtime_ns: int, size: int) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
@@ -314,7 +307,7 @@ def _store_rows(
     if previous is not None and "agents_sha256" in previous:
         specs = previous.get("spec_weights_sha256", {})
         legacy_current = previous["agents_sha256"] == legacy_agents_digest() and all(
-            Path(path).is_file() and _file_digest(*_file_key(Path(path))) == specs[spec]
+            Path(path).is_file() and _file_sha256(Path(path)) == specs[spec]
             for spec in specs
             if (path := parse_spec(spec)[1])
         )
@@ -373,8 +366,9 @@ def run_closed_loop(cfg: ClosedLoopConfig, progress: bool = True) -> dict[str, A
     atomic_write_text(out / "config.json", json.dumps(doc, indent=1, default=str) + "\n")
     bar = tqdm(total=len(tasks), initial=len(tasks) - len(pending), desc="closed loop", disable=not progress)
     t0 = time.perf_counter()
-    work = [(env, t, cfg.threads, cfg.planner_kwargs.get(t.planner, {}), weights[t.key]) for t in pending]
+    work = [(env, t, cfg.threads, cfg.planner_kwargs.get(t.planner, {})) for t in pending]
     for row in run_tasks(run_task, work, executor=cfg.executor, workers=cfg.workers):
+        row["weights_sha256"] = weights[row["key"]]
         store.append(row)
         valid[row["key"]] = row
         bar.update(1)
