@@ -6,6 +6,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import torch
+from conftest import load_script
 
 from uram_sim.city import GridSpec
 from uram_sim.recon import Belief, Observation, available_reconstructors, make_reconstructor, register_reconstructor
@@ -104,6 +105,45 @@ def test_augmented_minibatches_keep_radio_targets_and_geometry_together(fixture_
     assert overlap[0] == overlap[1]
     assert not torch.equal(plain[1], turned[1])  # the symmetries were applied
     assert sorted(turned[1].flatten().tolist()) == pytest.approx(sorted(plain[1].flatten().tolist()))
+
+
+def test_extra_channels_turn_with_their_map_and_train_a_unet_that_takes_them(tmp_path, fixture_maps):
+    from uram_sim.recon.train import make_inputs
+
+    # the targets themselves as the extra channels: under any symmetry they must still equal them
+    maps = replace(fixture_maps, extra=fixture_maps.target * 2.0)
+    cfg = TrainConfig(dataset="fixture", floor_share=0.0)
+    idx = np.arange(len(maps.target))
+    x, target, _ = make_inputs(maps, idx, 0.3, cfg, GRID, np.random.default_rng(0), augment=True)
+    layers = maps.target.shape[1]
+    assert x.shape[1] == 2 * layers + 2 + layers
+    assert torch.equal(x[:, 2 * layers + 2 :], target * 2.0)
+    assert not torch.equal(target, torch.from_numpy(maps.target))  # some maps were turned
+
+    cfg = replace(cfg, out_dir=str(tmp_path / "agent"), epochs=1, batch_size=4, unet=UNetConfig(layers=2, width=8))
+    with pytest.raises(ValueError, match="extra_inputs is 0"):
+        train_bayes_unet(cfg, progress=False, maps=(maps, GRID))
+    cfg = replace(cfg, unet=replace(cfg.unet, extra_inputs=layers))
+    assert train_bayes_unet(cfg, progress=False, maps=(maps, GRID))["eta"] > 0
+    with pytest.raises(ValueError, match="carry 0 extra channels"):
+        train_bayes_unet(replace(cfg, out_dir=str(tmp_path / "other")), progress=False)
+
+
+def test_oracle_transmitter_prior_sees_from_the_true_transmitter_and_scores_cell_kinds(fixture_maps):
+    oracle = load_script("recon_oracle_transmitter")
+    cfg = oracle.prior_config("fixture", GRID)
+    extra, visible = oracle.oracle_prior(fixture_maps, 0, cfg)
+    layers = fixture_maps.target.shape[1]
+    assert extra.shape == (3 * layers, *GRID.shape) and visible.shape == (layers, *GRID.shape)
+    # the visible channel is the line of sight; where it is clear, a building's edge can at most
+    # graze the path (J(0) = 6.0 dB, in 20 dB steps), and past the buildings it cuts it
+    assert np.array_equal(extra[layers : 2 * layers] > 0, visible)
+    assert extra[2 * layers :][visible].max() <= 6.03 / 20 < extra[2 * layers :][~visible].max()
+    truth = np.array([[[0.5, 0.5, 0.0, 0.3]]])
+    seen = np.array([[[True, False, False, False]]])
+    rmse = oracle.cell_kind_rmse(truth + 0.1, truth, np.ones_like(seen), seen)
+    assert rmse["rmse_los"] == pytest.approx(0.1) and rmse["share_shadow"] == pytest.approx(0.5)
+    assert rmse["share_noray"] == pytest.approx(0.25)
 
 
 def test_flight_shaped_masks_range_from_short_local_flights_to_the_curriculum_rate(fixture_maps):

@@ -30,7 +30,7 @@ from uram_sim.radio.field import CLIP_DB
 from uram_sim.recon.belief import Observation, calibration_error, interval_coverage
 from uram_sim.recon.masks import block_geometry_mask, iid_radio_mask, scanner_readings, trajectory_radio_mask
 from uram_sim.recon.registry import make_reconstructor
-from uram_sim.recon.train import load_maps
+from uram_sim.recon.train import MapSet, load_maps
 
 
 @dataclass(frozen=True)
@@ -103,6 +103,46 @@ def benchmark_fields(total: int, limit: int | None) -> list[int]:
     return sorted(set(np.rint(np.linspace(0, total - 1, limit)).astype(int).tolist()))
 
 
+def observe_field(
+    maps: MapSet,
+    grid: Any,
+    i: int,
+    setting: tuple[str, float, float],
+    cfg: OfflineBenchConfig,
+    rng: np.random.Generator,
+) -> tuple[Observation, np.ndarray]:
+    """The observation of field ``i`` under one setting ``(mask kind, amount, geometry share)``
+    and the radio mask it observes, drawn from ``rng`` (the benchmark's draws, in its order)."""
+    kind, amount, geo_share = setting
+    truth, valid, height = maps.target[i], maps.valid[i], maps.height[i]
+    if kind == "iid":
+        mask = iid_radio_mask(valid, amount, rng)
+    else:
+        mask = trajectory_radio_mask(valid, grid, 1.0, rng, max_length_m=amount * 1000.0)
+    values = scanner_readings(truth, cfg.noise_db, rng, cfg.floor_gain_db)
+    if 0 < geo_share < 1:
+        geo = block_geometry_mask(grid.shape, 5, geo_share, rng)
+    else:
+        geo = np.full(grid.shape, geo_share >= 1)
+    obs = Observation(
+        grid,
+        np.where(mask, values, 0).astype(np.float32),
+        mask.astype(np.int32),
+        np.where(geo, height, 0).astype(np.float32),
+        geo,
+    )
+    return obs, mask
+
+
+def warm_up(reconstructors: Iterable[Any], maps: MapSet, grid: Any, i: int, cfg: OfflineBenchConfig) -> None:
+    """One untimed call of each reconstructor on field ``i``: a cold call (allocator, kernel
+    selection) took 30 ms against 18 ms warm for the Bayesian UNet. Its observation draws from
+    a generator of its own, so the benchmark's masks do not depend on it."""
+    obs, _ = observe_field(maps, grid, i, ("iid", 0.02, 1.0), cfg, np.random.default_rng(cfg.seed + 1))
+    for rec in reconstructors:
+        rec.reconstruct(obs)
+
+
 def run_offline_benchmark(cfg: OfflineBenchConfig, progress: Callable[[str], None] = print) -> list[dict[str, Any]]:
     """One row per (field, setting, reconstructor)."""
     maps, grid = load_maps(cfg.dataset, splits=("rl", "eval"))
@@ -110,40 +150,12 @@ def run_offline_benchmark(cfg: OfflineBenchConfig, progress: Callable[[str], Non
     recs = {name: make_reconstructor(name) for name in cfg.reconstructors}
     rows = []
 
-    def observe(
-        i: int, kind: str, amount: float, geo_share: float, rng: np.random.Generator
-    ) -> tuple[Observation, np.ndarray]:
-        truth, valid, height = maps.target[i], maps.valid[i], maps.height[i]
-        if kind == "iid":
-            mask = iid_radio_mask(valid, amount, rng)
-        else:
-            mask = trajectory_radio_mask(valid, grid, 1.0, rng, max_length_m=amount * 1000.0)
-        values = scanner_readings(truth, cfg.noise_db, rng, cfg.floor_gain_db)
-        geo = (
-            block_geometry_mask(grid.shape, 5, geo_share, rng)
-            if 0 < geo_share < 1
-            else np.full(grid.shape, geo_share >= 1)
-        )
-        obs = Observation(
-            grid,
-            np.where(mask, values, 0).astype(np.float32),
-            mask.astype(np.int32),
-            np.where(geo, height, 0).astype(np.float32),
-            geo,
-        )
-        return obs, mask
-
-    # one untimed call each first: a cold call (allocator, kernel selection) took 30 ms against
-    # 18 ms warm for the Bayesian UNet; it draws from its own generator, so the benchmark's
-    # masks do not depend on it
-    warm_up, _ = observe(picked[0], "iid", 0.02, 1.0, np.random.default_rng(cfg.seed + 1))
-    for rec in recs.values():
-        rec.reconstruct(warm_up)
+    warm_up(recs.values(), maps, grid, picked[0], cfg)
     rng = np.random.default_rng(cfg.seed)
     for done, i in enumerate(picked, start=1):
         truth, valid = maps.target[i], maps.valid[i]
         for kind, amount, geo_share in _settings(cfg):
-            obs, mask = observe(i, kind, amount, geo_share, rng)
+            obs, mask = observe_field(maps, grid, i, (kind, amount, geo_share), cfg, rng)
             for name, rec in recs.items():
                 t0 = time.perf_counter()
                 belief = rec.reconstruct(obs)

@@ -107,13 +107,18 @@ class TrainConfig:
 class MapSet:
     """Training maps in memory: targets and valid cells ``(N, L, H, W)``, heights ``(N, H, W)``,
     and each map's transmitter ``(N, 3)`` [m] in the map's frame (the grid's south-west corner
-    at the ground is the origin; networks never see it, diagnostics do)."""
+    at the ground is the origin; networks never see it, diagnostics do).
+
+    ``extra`` ``(N, C, H, W)``, if set, are channels :func:`make_inputs` appends to each map's
+    network input (under the map's symmetry), for a UNet with ``extra_inputs = C``.
+    """
 
     target: np.ndarray
     valid: np.ndarray
     height: np.ndarray
     scene: list[str]
     transmitter_m: np.ndarray
+    extra: np.ndarray | None = None
 
 
 def load_maps(
@@ -166,9 +171,10 @@ def make_inputs(
     xs, targets, valids = [], [], []
     for i in idx:
         target, valid, height = maps.target[i], maps.valid[i], maps.height[i]
+        extra = maps.extra[i] if maps.extra is not None else np.zeros((0, *height.shape), np.float32)
         if augment:
             k, flip = int(rng.integers(4)), bool(rng.integers(2))
-            target, valid, height = (_symmetry(a, k, flip) for a in (target, valid, height))
+            target, valid, height, extra = (_symmetry(a, k, flip) for a in (target, valid, height, extra))
         if rng.random() >= cfg.trajectory_mask_prob:
             radio_mask = iid_radio_mask(valid, keep, rng)
         elif flight_km is not None:
@@ -182,14 +188,14 @@ def make_inputs(
         radio = np.where(radio_mask, readings, 0.0)
         geo = block_geometry_mask(grid.shape, cfg.geometry_patch, rng.uniform(*cfg.geometry_keep), rng)
         xs.append(
-            np.concatenate([radio, radio_mask, (np.where(geo, height, 0) / HEIGHT_SCALE_M)[None], geo[None]]).astype(
-                np.float32
-            )
+            np.concatenate(
+                [radio, radio_mask, (np.where(geo, height, 0) / HEIGHT_SCALE_M)[None], geo[None], extra]
+            ).astype(np.float32)
         )
         targets.append(target)
         valids.append(valid)
     x = torch.from_numpy(np.stack(xs))
-    assert x.shape[1] == 2 * n_layers + 2
+    assert x.shape[1] == 2 * n_layers + 2 + (0 if maps.extra is None else maps.extra.shape[1])
     return x, torch.from_numpy(np.stack(targets)), torch.from_numpy(np.stack(valids).astype(np.float32))
 
 
@@ -234,6 +240,7 @@ def _subset(maps: MapSet, keep: np.ndarray) -> MapSet:
         maps.height[keep],
         [s for s, k in zip(maps.scene, keep, strict=True) if k],
         maps.transmitter_m[keep],
+        None if maps.extra is None else maps.extra[keep],
     )
 
 
@@ -301,15 +308,23 @@ def recalibrate(model_path: str | Path, threads: int = 2) -> dict[str, Any]:
     return stats | kept
 
 
-def train_bayes_unet(cfg: TrainConfig, resume: bool = True, progress: bool = True) -> dict[str, Any]:
-    """Train (or continue training) the Bayesian UNet; returns the final statistics."""
+def train_bayes_unet(
+    cfg: TrainConfig, resume: bool = True, progress: bool = True, maps: tuple[MapSet, Any] | None = None
+) -> dict[str, Any]:
+    """Train (or continue training) the Bayesian UNet; returns the final statistics.
+
+    ``maps``: the training maps and grid, if not the dataset's training split as
+    :func:`load_maps` gives it (diagnostics that add ``extra`` channels pass their own)."""
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     out = Path(cfg.out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    maps, grid = load_maps(cfg.dataset)
+    maps, grid = maps if maps is not None else load_maps(cfg.dataset)
     if maps.target.shape[1] != cfg.unet.layers:
         raise ValueError(f"the dataset has {maps.target.shape[1]} layers, UNetConfig.layers is {cfg.unet.layers}")
+    extra = 0 if maps.extra is None else maps.extra.shape[1]
+    if extra != cfg.unet.extra_inputs:
+        raise ValueError(f"the maps carry {extra} extra channels, UNetConfig.extra_inputs is {cfg.unet.extra_inputs}")
     cfg = with_dataset_geometry(cfg, grid)
     train, val = split_validation(maps, cfg.val_fraction, cfg.seed)
     if cfg.train_scenes is not None:

@@ -56,6 +56,10 @@ class UNetConfig:
             the mean of S = 10 passes (0.0990 against 0.1058 with dropout off) on the same
             1 km flight and 2 % i.i.d. masks, but an S = 10 prediction took 24–28 ms against
             about 20 ms with one (2 threads, with this module's dropout).
+        extra_inputs: Channels the caller appends to the observation, after its ``2L + 2``
+            (0 for every shipped model). Diagnostics use them to hand the network what no
+            observation holds, such as the free-space prior from the true transmitter
+            (``scripts/recon_oracle_transmitter.py``).
     """
 
     layers: int = 4
@@ -65,6 +69,7 @@ class UNetConfig:
     fill_sigmas: tuple[float, ...] = (1.5, 4.0, 10.0)
     convs_per_stage: int = 1
     free_space: FreeSpaceConfig | None = None
+    extra_inputs: int = 0
 
     @classmethod
     def from_doc(cls, doc: dict) -> UNetConfig:
@@ -161,8 +166,18 @@ def _block(c_in: int, c_out: int, p: float, convs: int = 1) -> nn.Sequential:
     return nn.Sequential(*parts, MCDropout(p))
 
 
+def prior_inputs(prior: FreeSpaceMaps) -> torch.Tensor:
+    """The network's input channels ``(…, 3L, H, W)`` from a free-space prior ``(…, L, H, W)``.
+
+    The gain in 10 dB steps about 70 dB of loss and the knife edge in 20 dB steps, so both
+    spread over about one unit as the other inputs do (in the normalised unit the free-space
+    gain would only move from 0.60 to 0.41 between 10 and 280 m).
+    """
+    return torch.cat([(prior.gain_db + 70.0) / 10.0, prior.visible, prior.knife_edge_db / 20.0], dim=-3)
+
+
 class BayesianUNet(nn.Module):
-    """Input ``(B, 2L+2, H, W)`` → mean ``(B, L, H, W)`` and log-variance ``(B, L, H, W)``."""
+    """Input ``(B, 2L+2 + extra_inputs, H, W)`` → mean ``(B, L, H, W)`` and log-variance ``(B, L, H, W)``."""
 
     def __init__(self, config: UNetConfig | None = None) -> None:
         super().__init__()
@@ -172,7 +187,7 @@ class BayesianUNet(nn.Module):
         extra = self.fill.out_channels if self.fill is not None else 0
         extra += 3 * cfg.layers if cfg.free_space is not None else 0
         n = cfg.convs_per_stage
-        self.stem = _block(2 * cfg.layers + 2 + extra, widths[0], cfg.dropout, n)
+        self.stem = _block(2 * cfg.layers + 2 + cfg.extra_inputs + extra, widths[0], cfg.dropout, n)
         self.down = nn.ModuleList(_block(widths[i], widths[i + 1], cfg.dropout, n) for i in range(4))
         self.up = nn.ModuleList(
             _block(widths[i + 1] + widths[i], widths[i], cfg.dropout, n) for i in reversed(range(4))
@@ -189,11 +204,7 @@ class BayesianUNet(nn.Module):
         radio, mask = x[:, :layers], x[:, layers : 2 * layers]
         parts = [x]
         if self.config.free_space is not None:
-            prior = self.free_space_prior(x)
-            # the gain in 10 dB steps about 70 dB of loss and the knife edge in 20 dB steps, so
-            # both spread over about one unit as the other inputs do (in the normalised unit the
-            # free-space gain would only move from 0.60 to 0.41 between 10 and 280 m)
-            parts += [(prior.gain_db + 70.0) / 10.0, prior.visible, prior.knife_edge_db / 20.0]
+            parts.append(prior_inputs(self.free_space_prior(x)))
         if self.fill is not None:
             parts.append(self.fill(radio, mask))
         return torch.cat(parts, dim=1) if len(parts) > 1 else x
@@ -213,6 +224,13 @@ class BayesianUNet(nn.Module):
         return FreeSpaceMaps(*(torch.stack(group).to(x.dtype) for group in zip(*maps, strict=True)))
 
     def _body(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        h = self.features(x)
+        mean = torch.sigmoid(self.mean_head(h))  # the normalised unit lives in [0, 1]
+        logvar = self.logvar_head(h).clamp(*LOGVAR_RANGE)
+        return mean, logvar
+
+    def features(self, x: torch.Tensor) -> torch.Tensor:
+        """The last decoder stage's output ``(B, width, H, W)`` for the full input (fills included)."""
         skips = [self.stem(x)]
         for stage in self.down:
             skips.append(stage(F.max_pool2d(skips[-1], 2, ceil_mode=True)))
@@ -221,9 +239,7 @@ class BayesianUNet(nn.Module):
             skip = skips.pop()
             h = F.interpolate(h, size=skip.shape[-2:], mode="bilinear", align_corners=False)
             h = stage(torch.cat([h, skip], dim=1))
-        mean = torch.sigmoid(self.mean_head(h))  # the normalised unit lives in [0, 1]
-        logvar = self.logvar_head(h).clamp(*LOGVAR_RANGE)
-        return mean, logvar
+        return h
 
     def set_mc(self, on: bool, generator: torch.Generator | None = None) -> None:
         """Keep dropout on at inference (MC dropout), drawing its masks from ``generator``."""
