@@ -453,6 +453,36 @@ def test_gp_dkl_pretrains_and_conditions_on_samples(tmp_path, fixture_maps):
     assert refit > pretrained
 
 
+def test_gp_att_trains_on_samples_alone_and_conditions_on_them(tmp_path, fixture_maps):
+    from uram_sim.recon.gp_att import ATTConfig, save_gp_att, train_gp_att
+
+    cfg = ATTConfig(dim=32, steps=600, batch_size=8, targets_per_map=256, keep_range=(0.03, 0.1), learning_rate=2e-3)
+    model, log = train_gp_att(fixture_maps, GRID, cfg)
+    assert log[-1]["step"] == 600 and log[-1]["loss"] < log[0]["loss"]
+    path = tmp_path / "gp_att.pt"
+    save_gp_att(model, path)
+    rec = make_reconstructor("gp_att", model_path=path)
+    errs, blind_errs = [], []
+    for i in range(len(fixture_maps.target)):
+        target, valid = fixture_maps.target[i], fixture_maps.valid[i]
+        obs = _observation(target, valid, 0.05, seed=i)
+        belief = rec.reconstruct(obs)
+        assert belief.mean.shape == target.shape and (belief.uncertainty > 0).all()
+        assert np.array_equal(belief.mean, rec.reconstruct(obs).mean)  # its own seeded draws of z
+        errs.append(np.sqrt(np.mean((belief.mean - target)[valid] ** 2)))
+        # what a model blind to the positions would say: the mean of the samples everywhere
+        sample_mean = obs.radio[obs.radio_observed].mean()
+        blind_errs.append(np.sqrt(np.mean((target[valid] - sample_mean) ** 2)))
+    assert np.mean(errs) < np.mean(blind_errs)
+    # it does not see the buildings: the same samples with and without the height map agree
+    seen = replace(obs, height_m=fixture_maps.height[i], height_observed=np.ones(GRID.shape, bool))
+    assert np.array_equal(rec.reconstruct(seen).mean, belief.mean)
+    empty = replace(obs, radio=np.zeros_like(obs.radio), radio_count=np.zeros_like(obs.radio_count))
+    assert np.isfinite(rec.reconstruct(empty).mean).all()
+    with pytest.raises(FileNotFoundError, match="uram-sim train gp-att"):
+        make_reconstructor("gp_att", model_path=tmp_path / "none.pt")
+
+
 @pytest.mark.parametrize(
     ("loss", "sampling"), [("reference", "curriculum"), ("nll", "curriculum"), ("reference", "per_batch")]
 )

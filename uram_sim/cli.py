@@ -20,7 +20,7 @@ from uram_sim.city.procedural import STYLE_NAMES, ProceduralCityConfig, generate
 from uram_sim.city.sources import SOURCE_HELP, load_source
 from uram_sim.city.stats import TileSetStats, stats_table, tile_set_stats
 from uram_sim.city.tiling import TilingConfig, tile_city
-from uram_sim.fileio import atomic_write_text
+from uram_sim.fileio import atomic_write_csv, atomic_write_text
 
 
 class UsageError(Exception):
@@ -388,6 +388,21 @@ def cmd_train_gp_dkl(args: argparse.Namespace) -> None:
     print(f"wrote {out}")
 
 
+def cmd_train_gp_att(args: argparse.Namespace) -> None:
+    import torch
+
+    from uram_sim.recon.gp_att import ATTConfig, save_gp_att, train_gp_att
+    from uram_sim.recon.train import load_maps
+
+    torch.set_num_threads(args.threads)
+    maps, grid = load_maps(args.dataset)
+    model, log = train_gp_att(maps, grid, ATTConfig(steps=args.steps, seed=args.seed), progress=True)
+    out = Path(args.out_dir)
+    save_gp_att(model, out / "model.pt", {"dataset": args.dataset, "train_maps": len(maps.target), "log": log})
+    atomic_write_csv(out / "log.csv", log)
+    print(f"wrote {out / 'model.pt'}")
+
+
 def cmd_train_spectrum_surveying(args: argparse.Namespace) -> None:
     import torch
 
@@ -694,6 +709,14 @@ def build_parser() -> argparse.ArgumentParser:
     tdkl.add_argument("--steps", type=int, default=600)
     tdkl.add_argument("--seed", type=int, default=0)
     tdkl.set_defaults(func=cmd_train_gp_dkl)
+
+    tatt = train.add_parser("gp-att", help="train GP-ATT (an attentive neural process on the samples alone)")
+    tatt.add_argument("--dataset", default="uram-150")
+    tatt.add_argument("--out-dir", default="agents/gp_att")
+    tatt.add_argument("--steps", type=int, default=5000, help="training steps (ATTConfig.steps)")
+    tatt.add_argument("--threads", type=int, default=2)
+    tatt.add_argument("--seed", type=int, default=0)
+    tatt.set_defaults(func=cmd_train_gp_att)
 
     tss = train.add_parser("spectrum-surveying", help="train the Spectrum Surveying baseline on the training maps")
     tss.add_argument("--dataset", default="uram-150")

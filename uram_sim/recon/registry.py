@@ -39,7 +39,7 @@ class Reconstructor(Protocol):
 
 def _load_builtins() -> None:
     # importing the modules registers them; kept lazy so that torch loads only when needed
-    from uram_sim.recon import baselines, bayes_unet, gp_dkl, spectrum_surveying  # noqa: F401
+    from uram_sim.recon import baselines, bayes_unet, gp_att, gp_dkl, spectrum_surveying  # noqa: F401
 
 
 RECONSTRUCTORS = Registry("reconstructor", _load_builtins)
