@@ -60,6 +60,7 @@ DISPLAY = {
     "bayes_unet": "Bayesian UNet",
     "spectrum_surveying": "Spectrum Surveying",
     "gp_dkl": "GP-DKL",
+    "gp_att": "GP-ATT",
     "gp": "GP",
     "idw": "IDW",
 }
