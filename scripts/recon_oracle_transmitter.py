@@ -54,12 +54,12 @@ from uram_sim.recon.storage import save_torch
 from uram_sim.recon.train import (
     MapSet,
     TrainConfig,
+    free_space_for_dataset,
     load_maps,
     make_inputs,
     split_validation,
     train_bayes_unet,
     validation_inputs,
-    with_dataset_geometry,
 )
 from uram_sim.recon.unet import BayesianUNet, UNetConfig, prior_inputs
 
@@ -70,9 +70,7 @@ CELL_KINDS = ("los", "shadow", "noray")
 
 def prior_config(dataset: str, grid: Any) -> FreeSpaceConfig:
     """The free-space prior's settings at the dataset's cells, layers and carrier."""
-    cfg = with_dataset_geometry(TrainConfig(dataset=dataset, unet=UNetConfig(free_space=FreeSpaceConfig())), grid)
-    assert cfg.unet.free_space is not None
-    return cfg.unet.free_space
+    return free_space_for_dataset(FreeSpaceConfig(), dataset, grid)
 
 
 def oracle_prior(
@@ -136,7 +134,8 @@ class Locator(BayesianUNet):
         cols = logits.shape[-1]
         r, c = divmod(int(logits.argmax()), cols)
         r0, c0 = max(r - 1, 0), max(c - 1, 0)
-        w = torch.softmax(logits[r0 : r + 2, c0 : c + 2].flatten(), 0).reshape(logits[r0 : r + 2, c0 : c + 2].shape)
+        window = logits[r0 : r + 2, c0 : c + 2]
+        w = torch.softmax(window.flatten(), 0).reshape(window.shape)
         rr, cc = torch.meshgrid(torch.arange(r0, r0 + w.shape[0]), torch.arange(c0, c0 + w.shape[1]), indexing="ij")
         y = float((w * (rr + 0.5)).sum()) * cell_m
         x_m = float((w * (cc + 0.5)).sum()) * cell_m

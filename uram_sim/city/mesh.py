@@ -16,7 +16,6 @@ from typing import Literal
 import manifold3d
 import numpy as np
 import trimesh
-from shapely.geometry.polygon import orient
 
 from uram_sim.city.cuboids import Box, boxes_for_building
 from uram_sim.city.model import Building, City
@@ -42,9 +41,9 @@ def _box_manifold(box: Box) -> manifold3d.Manifold:
 
 
 def _footprint_manifold(building: Building) -> manifold3d.Manifold:
-    # the exterior counter-clockwise and the holes clockwise, so the positive fill rule (the
-    # only one manifold3d 4 has; 3.x defaults to it) leaves the courtyards empty
-    fp = orient(building.footprint, sign=1.0)
+    # Building keeps the exterior counter-clockwise and the holes clockwise, so the positive
+    # fill rule (the only one manifold3d 4 has; 3.x defaults to it) leaves the courtyards empty
+    fp = building.footprint
     rings = [np.asarray(fp.exterior.coords)[:-1]] + [np.asarray(r.coords)[:-1] for r in fp.interiors]
     section = manifold3d.CrossSection([r.astype(np.float64) for r in rings])
     body = manifold3d.Manifold.extrude(section, building.height_m - building.min_height_m)

@@ -39,7 +39,7 @@ from uram_sim.recon.registry import register_reconstructor
 from uram_sim.recon.storage import save_torch
 
 DEFAULT_MODEL = Path(__file__).resolve().parents[2] / "agents" / "gp_att" / "model.pt"
-LOGVAR_RANGE = (-12.0, 0.0)
+LOGVAR_RANGE = (-12.0, 0.0)  # values live in [0, 1]: a variance above 1 says nothing more
 
 
 @dataclass(frozen=True)
@@ -160,8 +160,15 @@ def cell_positions(shape: tuple[int, int, int], cell_m: float, layer_heights_m: 
     return (2.0 * grid - 1.0).astype(np.float32)
 
 
-def _subsample(n: int, limit: int) -> np.ndarray:
-    return np.arange(n) if n <= limit else np.rint(np.linspace(0, n - 1, limit)).astype(int)
+def context_set(
+    cells: torch.Tensor, observed: np.ndarray, values: np.ndarray, limit: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Positions ``(N, 3)`` and values ``(N,)`` of the observed cells (``observed`` and
+    ``values`` over the grid), at most ``limit`` of them, evenly spread beyond."""
+    idx = np.flatnonzero(observed.ravel())
+    if len(idx) > limit:
+        idx = idx[np.rint(np.linspace(0, len(idx) - 1, limit)).astype(int)]
+    return cells.reshape(-1, 3)[idx].numpy(), values.ravel()[idx]
 
 
 def _padded(sets: list[tuple[np.ndarray, np.ndarray]]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -200,9 +207,9 @@ def train_gp_att(
         x, target, valid = make_inputs(maps, idx, keep, train_cfg, grid, rng, augment=True)
         context, targets = [], []
         for b in range(len(idx)):
-            observed = np.flatnonzero(x[b, layers : 2 * layers].numpy().ravel())
-            observed = observed[_subsample(len(observed), cfg.max_context)]
-            context.append((cells.reshape(-1, 3)[observed].numpy(), x[b, :layers].numpy().ravel()[observed]))
+            context.append(
+                context_set(cells, x[b, layers : 2 * layers].numpy(), x[b, :layers].numpy(), cfg.max_context)
+            )
             where = np.flatnonzero(valid[b].numpy().ravel())
             pick = rng.choice(where, size=min(cfg.targets_per_map, len(where)), replace=False)
             targets.append((cells.reshape(-1, 3)[pick].numpy(), target[b].numpy().ravel()[pick]))
@@ -260,20 +267,20 @@ class GPATTReconstructor:
         self.model = AttentiveNP(ATTConfig(**doc)).eval()
         self.model.load_state_dict(record["state_dict"])
         self.samples, self.seed = samples, seed
-        self._cells: dict[tuple, torch.Tensor] = {}
+        # per grid: the cell positions, and their encodings as targets (the same every update)
+        self._cells: dict[tuple, tuple[torch.Tensor, torch.Tensor]] = {}
 
     @torch.no_grad()
     def reconstruct(self, observation: Observation) -> Belief:
         g, shape = observation.grid, observation.radio.shape
         key = (shape, g.cell_m, tuple(g.layer_heights_m))
         if key not in self._cells:
-            positions = cell_positions(shape, g.cell_m, tuple(g.layer_heights_m))
-            self._cells[key] = torch.from_numpy(positions.reshape(-1, 3))
-        cells = self._cells[key]
-        observed = np.flatnonzero(observation.radio_observed.ravel())
-        observed = observed[_subsample(len(observed), self.model.config.max_context)]
-        c_pos, c_val, c_pad = _padded([(cells[observed].numpy(), observation.radio.ravel()[observed])])
-        ce, te = self.model.encode_position(c_pos), self.model.encode_position(cells[None])
+            positions = torch.from_numpy(cell_positions(shape, g.cell_m, tuple(g.layer_heights_m)).reshape(-1, 3))
+            self._cells[key] = positions, self.model.encode_position(positions[None])
+        cells, te = self._cells[key]
+        context = context_set(cells, observation.radio_observed, observation.radio, self.model.config.max_context)
+        c_pos, c_val, c_pad = _padded([context])
+        ce = self.model.encode_position(c_pos)
         r = self.model.attend(ce, c_val, c_pad, te)
         mu, sd = self.model.latent(ce, c_val, c_pad)
         generator = torch.Generator().manual_seed(self.seed)

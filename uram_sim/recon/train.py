@@ -34,6 +34,7 @@ from uram_sim.radio.dataset import dataset_dir, load_manifest
 from uram_sim.radio.field import grid_from_doc, load_shard, normalize_gain_db, valid_cells
 from uram_sim.radio.scanner import ScannerConfig
 from uram_sim.recon.belief import HEIGHT_SCALE_M, calibration_error, interval_coverage
+from uram_sim.recon.free_space import FreeSpaceConfig
 from uram_sim.recon.masks import block_geometry_mask, iid_radio_mask, scanner_readings, trajectory_radio_mask
 from uram_sim.recon.storage import save_torch
 from uram_sim.recon.unet import BayesianUNet, UNetConfig, gaussian_nll
@@ -401,14 +402,18 @@ def with_dataset_geometry(cfg: TrainConfig, grid: Any) -> TrainConfig:
     prior = cfg.unet.free_space
     if prior is None:
         return cfg
-    frequency = load_manifest(dataset_dir(cfg.dataset))["config"]["radio"]["frequency_hz"]
-    prior = replace(
+    return replace(cfg, unet=replace(cfg.unet, free_space=free_space_for_dataset(prior, cfg.dataset, grid)))
+
+
+def free_space_for_dataset(prior: FreeSpaceConfig, dataset: str, grid: Any) -> FreeSpaceConfig:
+    """``prior`` at the dataset's cells, layers and carrier."""
+    frequency = load_manifest(dataset_dir(dataset))["config"]["radio"]["frequency_hz"]
+    return replace(
         prior,
         cell_m=float(grid.cell_m),
         layer_heights_m=tuple(map(float, grid.layer_heights_m)),
         frequency_hz=float(frequency),
     )
-    return replace(cfg, unet=replace(cfg.unet, free_space=prior))
 
 
 def validation_inputs(val: MapSet, cfg: TrainConfig, grid: Any) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
