@@ -483,6 +483,38 @@ def test_gp_att_trains_on_samples_alone_and_conditions_on_them(tmp_path, fixture
         make_reconstructor("gp_att", model_path=tmp_path / "none.pt")
 
 
+def test_gp_att_attention_tells_how_near_the_samples_are():
+    from uram_sim.recon.gp_att import LaplaceAttention
+
+    torch.manual_seed(0)
+    attention = LaplaceAttention(8, 2)
+    context = torch.tensor([[[0.0, 0.0, 0.0], [0.05, 0.0, 0.0], [0.9, 0.9, 0.0]]])
+    h = torch.randn(1, 3, 8)
+    targets = torch.tensor([[[0.0, 0.1, 0.0], [0.5, 0.0, 0.0], [-0.9, -0.9, 0.0]]])
+    one = torch.tensor([[False, True, True]])
+    view, near_one = attention(targets, context, h, one)
+    assert view.shape == (1, 3, 8) and near_one.shape == (1, 3, 2)
+    # nearness falls with the distance to the one sample, on every head
+    assert (near_one[0, 0] > near_one[0, 1]).all() and (near_one[0, 1] > near_one[0, 2]).all()
+    # a second sample close by raises it; to the short head (4 % of the map) a third one
+    # far off adds nothing
+    _, near_two = attention(targets, context, h, torch.tensor([[False, False, True]]))
+    _, near_all = attention(targets, context, h, torch.tensor([[False, False, False]]))
+    assert (near_two[0, 0] > near_one[0, 0]).all()
+    assert torch.isclose(near_all[0, 0, 0], near_two[0, 0, 0], atol=1e-6)
+
+
+def test_gp_att_refuses_weights_of_another_network(tmp_path):
+    from uram_sim.recon.gp_att import ATTConfig, AttentiveNP, save_gp_att
+
+    model = AttentiveNP(ATTConfig(dim=16))
+    model.decoder[0] = torch.nn.Linear(model.decoder[0].in_features - 4, 16)  # the decoder before nearness
+    path = tmp_path / "old.pt"
+    save_gp_att(model, path)
+    with pytest.raises(ValueError, match="uram-sim train gp-att"):
+        make_reconstructor("gp_att", model_path=path)
+
+
 @pytest.mark.parametrize(
     ("loss", "sampling"), [("reference", "curriculum"), ("nll", "curriculum"), ("reference", "per_batch")]
 )

@@ -35,6 +35,7 @@ import torch
 from torch import nn
 
 from uram_sim.recon.belief import Belief, Observation
+from uram_sim.recon.masks import log_uniform
 from uram_sim.recon.registry import register_reconstructor
 from uram_sim.recon.storage import save_torch
 
@@ -56,6 +57,9 @@ class ATTConfig:
         targets_per_map: Cells scored per training map.
         keep_range: Share of the valid cells observed in training, drawn log-uniformly per
             minibatch (flight-shaped masks observe between 0.2 % and that share).
+        sparse_share: Share of the minibatches whose observed share is drawn log-uniformly
+            from ``sparse_range`` instead: a closed-loop episode starts from one sample.
+        sparse_range: The observed share of those minibatches (1e-4: one cell of a map).
         batch_size: Maps per training step.
         steps: Training steps.
         learning_rate: Adam's initial step; cosine annealing to 0.
@@ -70,6 +74,8 @@ class ATTConfig:
     max_context: int = 1024
     targets_per_map: int = 512
     keep_range: tuple[float, float] = (0.005, 0.05)
+    sparse_share: float = 0.25
+    sparse_range: tuple[float, float] = (1e-4, 0.005)
     batch_size: int = 16
     steps: int = 5000
     learning_rate: float = 5e-4
@@ -96,7 +102,7 @@ class AttentiveNP(nn.Module):
         self.deterministic = nn.ModuleList(nn.TransformerEncoderLayer(**layer) for _ in blocks)
         self.latent_out = nn.Linear(cfg.dim, 2 * cfg.latent)
         self.cross = LaplaceAttention(cfg.dim, cfg.heads)
-        self.decoder = _mlp(pos + cfg.dim + cfg.latent, cfg.dim, 2)
+        self.decoder = _mlp(pos + cfg.dim + cfg.heads + cfg.latent, cfg.dim, 2)
 
     def encode_position(self, p: torch.Tensor) -> torch.Tensor:
         angles = p[..., None] * self.freq  # (…, 3, K)
@@ -113,13 +119,15 @@ class AttentiveNP(nn.Module):
     def attend(
         self, pos: torch.Tensor, values: torch.Tensor, pad: torch.Tensor, target_pos: torch.Tensor
     ) -> torch.Tensor:
-        """The deterministic path: each target's attention-weighted view of the context ``(B, T, dim)``
-        (``pos`` and ``target_pos`` are encoded positions; their first three entries are x, y, z)."""
+        """The deterministic path: each target's attention-weighted view of the context and how
+        near that context is, ``(B, T, dim + heads)`` (``pos`` and ``target_pos`` are encoded
+        positions; their first three entries are x, y, z)."""
         xyz, target_xyz = pos[..., :3], target_pos[..., :3]
         h = self.context_in(torch.cat([pos, values[..., None]], -1))
         for block in self.deterministic:
             h = block(h, src_key_padding_mask=pad)
-        return self.cross(target_xyz, xyz, h, pad)
+        view, nearness = self.cross(target_xyz, xyz, h, pad)
+        return torch.cat([view, nearness], -1)
 
     def decode(self, target_pos: torch.Tensor, r: torch.Tensor, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         z = z[:, None].expand(-1, target_pos.shape[1], -1)
@@ -132,7 +140,14 @@ class LaplaceAttention(nn.Module):
     context point ``c`` by ``softmax_c(−‖x_t − x_c‖ / ℓ_h)`` (Kim et al.'s Laplace attention,
     one learned length scale per head, started from 2 to 50 % of the map). Dot-product
     attention on learned position features spread its weight over the whole map here: after
-    5000 steps its error did not fall with more samples (0.115 from 0.5 to 5 % of the cells)."""
+    5000 steps its error did not fall with more samples (0.115 from 0.5 to 5 % of the cells).
+
+    Beside the attended values it returns each head's **nearness** of the context,
+    ``logsumexp_c(−‖x_t − x_c‖ / ℓ_h)`` (a soft minimum of the distance, growing with the
+    samples close by), scaled by 1/10. The softmax's weights sum to one wherever the samples
+    are, so without it a target 300 m from the only sample looked to the decoder like one next
+    to it, and GP-ATT grew surer as it extrapolated: in closed loop, which starts from one
+    sample, its Σ often rose over an episode."""
 
     def __init__(self, dim: int, heads: int) -> None:
         super().__init__()
@@ -140,13 +155,18 @@ class LaplaceAttention(nn.Module):
         self.log_length = nn.Parameter(torch.linspace(math.log(0.04), math.log(1.0), heads))
         self.value, self.out = nn.Linear(dim, dim), nn.Linear(dim, dim)
 
-    def forward(self, target_xyz: torch.Tensor, xyz: torch.Tensor, h: torch.Tensor, pad: torch.Tensor) -> torch.Tensor:
+    def forward(
+        self, target_xyz: torch.Tensor, xyz: torch.Tensor, h: torch.Tensor, pad: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         b, t, n = target_xyz.shape[0], target_xyz.shape[1], xyz.shape[1]
         distance = torch.cdist(target_xyz, xyz)  # (B, T, N)
         logits = -distance[:, None] / self.log_length.exp()[None, :, None, None]  # (B, heads, T, N)
-        weights = torch.softmax(logits.masked_fill(pad[:, None, None], float("-inf")), dim=-1)
+        logits = logits.masked_fill(pad[:, None, None], float("-inf"))
+        total = torch.logsumexp(logits, dim=-1, keepdim=True)  # (B, heads, T, 1)
+        weights = torch.exp(logits - total)
         v = self.value(h).reshape(b, n, self.heads, -1).transpose(1, 2)  # (B, heads, N, dim / heads)
-        return self.out((weights @ v).transpose(1, 2).reshape(b, t, -1))
+        view = self.out((weights @ v).transpose(1, 2).reshape(b, t, -1))
+        return view, total[..., 0].transpose(1, 2).clamp(-50.0, 10.0) / 10.0
 
 
 def cell_positions(shape: tuple[int, int, int], cell_m: float, layer_heights_m: tuple[float, ...]) -> np.ndarray:
@@ -202,7 +222,8 @@ def train_gp_att(
     for step in range(cfg.steps):
         for group in opt.param_groups:
             group["lr"] = 0.5 * cfg.learning_rate * (1 + math.cos(math.pi * step / cfg.steps))
-        keep = math.exp(rng.uniform(*np.log(cfg.keep_range)))
+        share_range = cfg.sparse_range if rng.random() < cfg.sparse_share else cfg.keep_range
+        keep = log_uniform(*share_range, rng)
         idx = rng.integers(len(maps.target), size=cfg.batch_size)
         x, target, valid = make_inputs(maps, idx, keep, train_cfg, grid, rng, augment=True)
         context, targets = [], []
@@ -265,7 +286,13 @@ class GPATTReconstructor:
         record = torch.load(p, weights_only=False, map_location="cpu")
         doc = {k: tuple(v) if isinstance(v, list) else v for k, v in record["config"].items()}
         self.model = AttentiveNP(ATTConfig(**doc)).eval()
-        self.model.load_state_dict(record["state_dict"])
+        try:
+            self.model.load_state_dict(record["state_dict"])
+        except RuntimeError as error:
+            raise ValueError(
+                f"{p}: weights of an earlier GP-ATT network do not fit this one; "
+                "train it again with `uram-sim train gp-att`"
+            ) from error
         self.samples, self.seed = samples, seed
         # per grid: the cell positions, and their encodings as targets (the same every update)
         self._cells: dict[tuple, tuple[torch.Tensor, torch.Tensor]] = {}

@@ -20,6 +20,11 @@ from uram_sim.city.grid import GridSpec
 from uram_sim.radio.field import CLIP_DB, normalize_gain_db
 
 
+def log_uniform(low: float, high: float, rng: np.random.Generator) -> float:
+    """A share drawn log-uniformly from [``low``, ``high``]: as many draws per decade."""
+    return math.exp(rng.uniform(math.log(low), math.log(high)))
+
+
 def iid_radio_mask(valid: np.ndarray, keep: float, rng: np.random.Generator) -> np.ndarray:
     """Bernoulli(``keep``) over the valid cells ``(layers, H, W)``."""
     return valid & (rng.random(valid.shape) < keep)

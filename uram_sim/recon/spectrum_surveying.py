@@ -26,6 +26,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from uram_sim.recon.belief import HEIGHT_SCALE_M, Belief, Observation
+from uram_sim.recon.masks import log_uniform
 from uram_sim.recon.registry import register_reconstructor
 from uram_sim.recon.storage import save_torch
 
@@ -283,7 +284,7 @@ def train_spectrum_surveying(
                 keep = epoch_keep
                 if cfg.sampling == "per_batch":  # log-uniform between the curriculum's two ends
                     sparse, dense = 1 - tcfg.mask_ratio[1], 1 - tcfg.mask_ratio[0]
-                    keep = math.exp(rng.uniform(math.log(sparse), math.log(dense)))
+                    keep = log_uniform(sparse, dense, rng)
                 x, target, valid = make_inputs(train, idx, keep, tcfg, grid, rng, augment=tcfg.augment)
                 xs = ss_inputs(x, heights)
                 mean, std = net(xs)

@@ -1,0 +1,120 @@
+"""Does a reconstructor's total uncertainty Σ fall as a flight's samples come in?
+
+A closed-loop episode starts from one sample, and the planners and the policy's reward
+(``uram_sim.envs.radio_mapping``) act on Σ, the uncertainty summed over the valid cells. A
+reconstructor whose Σ rises as it learns more gives them no signal. This diagnostic flies a
+random polyline over each of the offline benchmark's test fields (straight legs of 20–80 m,
+each on one altitude layer, sampled every metre as the scanner samples at 10 Hz and 10 m/s),
+and reconstructs from the first n cells it visits, n = 1, 3, 10, 30, 100, 300. The readings
+are the benchmark's: 2 dB noise, censored at the scanner's −120 dB floor as in closed loop.
+
+Writes ``rows.csv`` (one row per field, n and reconstructor: Σ, RMSE) and ``summary.md``
+(per reconstructor and n: the median and mean of Σ(n)/Σ(1) over the fields, the share of
+fields whose Σ rose since the previous n, and the mean RMSE), atomically. The closed-loop
+reports' "Σ reduction" is one minus the mean ratio at the episode's end.
+
+    .venv/bin/python scripts/recon_uncertainty_vs_samples.py --reconstructors gp_att,bayes_unet \\
+        --fields 24 --out-dir docs/bench/recon-gp-att/sigma-vs-samples
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from pathlib import Path
+
+import numpy as np
+
+from uram_sim.bench.recon_offline import benchmark_fields
+from uram_sim.fileio import atomic_write_csv, atomic_write_text
+from uram_sim.recon.belief import Observation
+from uram_sim.recon.masks import scanner_readings
+from uram_sim.recon.registry import make_reconstructor
+from uram_sim.recon.train import load_maps
+
+COUNTS = (1, 3, 10, 30, 100, 300)
+
+
+def flight_cells(valid: np.ndarray, grid, rng: np.random.Generator, cells: int) -> list[tuple[int, int, int]]:
+    """The first ``cells`` distinct valid cells a random polyline visits, in order."""
+    x0, y0, x1, y1 = grid.extent_m
+    order: list[tuple[int, int, int]] = []
+    seen: set[tuple[int, int, int]] = set()
+    p = np.array([rng.uniform(x0, x1), rng.uniform(y0, y1)])
+    for _ in range(10_000):
+        if len(order) >= cells:
+            break
+        layer = int(rng.integers(valid.shape[0]))
+        heading = rng.uniform(0, 2 * math.pi)
+        q = np.clip(p + rng.uniform(20, 80) * np.array([math.cos(heading), math.sin(heading)]), [x0, y0], [x1, y1])
+        for t in np.linspace(0, 1, max(2, int(np.linalg.norm(q - p)))):
+            x, y = p + t * (q - p)
+            cell = (
+                layer,
+                min(int((y - y0) / grid.cell_m), valid.shape[1] - 1),
+                min(int((x - x0) / grid.cell_m), valid.shape[2] - 1),
+            )
+            if valid[cell] and cell not in seen:
+                seen.add(cell)
+                order.append(cell)
+        p = q
+    return order[:cells]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--reconstructors", default="gp_att,bayes_unet", help="registry specs, comma-separated")
+    ap.add_argument("--dataset", default="uram-150")
+    ap.add_argument("--fields", type=int, default=24, help="the offline benchmark's first N test fields")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out-dir", required=True)
+    args = ap.parse_args()
+
+    maps, grid = load_maps(args.dataset, splits=("rl", "eval"))
+    recs = {spec: make_reconstructor(spec) for spec in args.reconstructors.split(",")}
+    rng = np.random.default_rng(args.seed)
+    rows = []
+    for done, i in enumerate(benchmark_fields(len(maps.target), args.fields), start=1):
+        truth, valid = maps.target[i], maps.valid[i]
+        readings = scanner_readings(truth, 2.0, rng, -120.0)
+        order = flight_cells(valid, grid, rng, max(COUNTS))
+        for n in COUNTS:
+            mask = np.zeros(valid.shape, bool)
+            mask[tuple(np.array(order[:n]).T)] = True
+            obs = Observation(
+                grid,
+                np.where(mask, readings, 0).astype(np.float32),
+                mask.astype(np.int32),
+                maps.height[i].astype(np.float32),
+                np.ones(grid.shape, bool),
+            )
+            for spec, rec in recs.items():
+                belief = rec.reconstruct(obs)
+                rmse = float(np.sqrt(np.mean((belief.mean - truth)[valid] ** 2)))
+                rows.append(
+                    {"map": i, "n": n, "reconstructor": spec, "sigma": belief.total_uncertainty(valid), "rmse": rmse}
+                )
+        print(f"field {done}/{args.fields}", flush=True)
+
+    lines = [
+        "| reconstructor | n | median Σ(n)/Σ(1) | mean Σ(n)/Σ(1) | fields where Σ rose since the previous n "
+        "| mean RMSE |",
+        "|---|---|---|---|---|---|",
+    ]
+    for spec in recs:
+        sigma = {(r["map"], r["n"]): r["sigma"] for r in rows if r["reconstructor"] == spec}
+        fields = sorted({m for m, _ in sigma})
+        for k, n in enumerate(COUNTS):
+            ratios = [sigma[m, n] / sigma[m, 1] for m in fields]
+            rose = "–" if k == 0 else f"{np.mean([sigma[m, n] > sigma[m, COUNTS[k - 1]] for m in fields]):.0%}"
+            rmse = np.mean([r["rmse"] for r in rows if r["reconstructor"] == spec and r["n"] == n])
+            lines.append(f"| {spec} | {n} | {np.median(ratios):.2f} | {np.mean(ratios):.2f} | {rose} | {rmse:.4f} |")
+    out = Path(args.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_csv(out / "rows.csv", rows)
+    atomic_write_text(out / "summary.md", "\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
