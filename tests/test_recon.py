@@ -146,15 +146,44 @@ def test_oracle_transmitter_prior_sees_from_the_true_transmitter_and_scores_cell
     assert rmse["share_noray"] == pytest.approx(0.25)
 
 
-def test_flight_shaped_masks_range_from_short_local_flights_to_the_curriculum_rate(fixture_maps):
+@pytest.mark.parametrize(
+    "cfg",
+    [
+        TrainConfig(dataset="fixture", trajectory_mask_prob=1.0, trajectory_keep_min=0.01),
+        TrainConfig(dataset="fixture", trajectory_mask_prob=0.0, iid_keep_min=0.01),
+    ],
+    ids=["flights", "iid"],
+)
+def test_sparse_masks_range_from_a_few_cells_to_the_curriculum_rate(fixture_maps, cfg):
     from uram_sim.recon.train import make_inputs
 
-    cfg = TrainConfig(dataset="fixture", trajectory_mask_prob=1.0, trajectory_keep_min=0.01)
     idx = np.repeat(np.arange(len(fixture_maps.target)), 8)
     x, _, valid = make_inputs(fixture_maps, idx, 0.2, cfg, GRID, np.random.default_rng(0))
     layers = fixture_maps.target.shape[1]
     share = x[:, layers : 2 * layers].sum(dim=(1, 2, 3)) / valid.sum(dim=(1, 2, 3))
     assert share.min() < 0.05 and share.max() > 0.1 and share.max() < 0.3
+
+
+def test_validation_masks_do_not_follow_the_training_mix(fixture_maps):
+    from uram_sim.recon.train import validation_inputs
+
+    shipped = validation_inputs(fixture_maps, TrainConfig(dataset="fixture"), GRID)
+    iid_only = validation_inputs(
+        fixture_maps, TrainConfig(dataset="fixture", trajectory_mask_prob=0.0, iid_keep_min=0.002), GRID
+    )
+    for a, b in zip(shipped, iid_only, strict=True):
+        assert torch.equal(a, b)
+
+
+def test_iid_masks_keep_the_curriculum_rate_by_default(fixture_maps):
+    from uram_sim.recon.train import make_inputs
+
+    cfg = TrainConfig(dataset="fixture", trajectory_mask_prob=0.0)
+    idx = np.repeat(np.arange(len(fixture_maps.target)), 4)
+    x, _, valid = make_inputs(fixture_maps, idx, 0.2, cfg, GRID, np.random.default_rng(0))
+    layers = fixture_maps.target.shape[1]
+    share = x[:, layers : 2 * layers].sum(dim=(1, 2, 3)) / valid.sum(dim=(1, 2, 3))
+    assert share.min() > 0.15 and share.max() < 0.25
 
 
 def test_beta_nll_rescales_the_mean_gradient_by_the_variance():

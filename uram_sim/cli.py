@@ -332,6 +332,7 @@ def cmd_train_recon(args: argparse.Namespace) -> None:
         batch_size=args.batch_size,
         learning_rate=args.lr,
         trajectory_mask_prob=args.trajectory_mask_prob,
+        iid_keep_min=args.iid_keep_min,
         augment=not args.no_augment,
         nll_beta=args.nll_beta,
         train_scenes=args.train_scenes,
@@ -671,6 +672,13 @@ def build_parser() -> argparse.ArgumentParser:
     trec.add_argument("--lr", type=float, default=1e-3)
     trec.add_argument("--width", type=int, default=16, help="channels of the first UNet stage")
     trec.add_argument("--trajectory-mask-prob", type=float, default=0.5, help="share of flight-shaped radio masks")
+    trec.add_argument(
+        "--iid-keep-min",
+        type=float,
+        default=None,
+        help="i.i.d. masks observe a share drawn log-uniformly from this to the curriculum's rate "
+        "(default: the curriculum's rate, as in the paper)",
+    )
     trec.add_argument("--nll-beta", type=float, default=0.5, help="β of the β-NLL (0: the paper's plain NLL)")
     trec.add_argument("--no-augment", action="store_true", help="no random rotations / mirrors of the maps")
     trec.add_argument(

@@ -35,7 +35,13 @@ from uram_sim.radio.field import grid_from_doc, load_shard, normalize_gain_db, v
 from uram_sim.radio.scanner import ScannerConfig
 from uram_sim.recon.belief import HEIGHT_SCALE_M, calibration_error, interval_coverage
 from uram_sim.recon.free_space import FreeSpaceConfig
-from uram_sim.recon.masks import block_geometry_mask, iid_radio_mask, scanner_readings, trajectory_radio_mask
+from uram_sim.recon.masks import (
+    block_geometry_mask,
+    iid_radio_mask,
+    log_uniform,
+    scanner_readings,
+    trajectory_radio_mask,
+)
 from uram_sim.recon.storage import save_torch
 from uram_sim.recon.unet import BayesianUNet, UNetConfig, gaussian_nll
 
@@ -59,6 +65,12 @@ class TrainConfig:
         trajectory_keep_min: A flight-shaped mask observes a share of the valid cells drawn
             log-uniformly between this and the curriculum's keep rate, so the network also sees
             the short, local flights a closed-loop episode starts with (and is unsure far from them).
+        iid_keep_min: With a value, an i.i.d. mask likewise observes a share drawn
+            log-uniformly between this and the curriculum's keep rate; ``None`` (the default, and
+            the paper's) observes the curriculum's rate. With ``trajectory_mask_prob=0`` and the
+            same value as ``trajectory_keep_min``, a run trains on the mix's sampling densities
+            without its flight shapes: without it, an i.i.d.-only run never sees fewer than the
+            curriculum's last 2 % and failed on 1 km flights (0.289 RMSE against 0.092).
         geometry_patch: Side of the geometric mask's patches [cells].
         geometry_keep: Range of p_g, the keep probability of a patch.
         input_noise_db: Gaussian noise on observed radio values, as the scanner adds [dB].
@@ -89,6 +101,7 @@ class TrainConfig:
     mask_ratio: tuple[float, float] = (0.8, 0.98)
     trajectory_mask_prob: float = 0.5
     trajectory_keep_min: float = 0.002
+    iid_keep_min: float | None = None
     geometry_patch: int = 5
     geometry_keep: tuple[float, float] = (0.0, 1.0)
     input_noise_db: float = 2.0
@@ -177,12 +190,12 @@ def make_inputs(
             k, flip = int(rng.integers(4)), bool(rng.integers(2))
             target, valid, height, extra = (_symmetry(a, k, flip) for a in (target, valid, height, extra))
         if rng.random() >= cfg.trajectory_mask_prob:
-            radio_mask = iid_radio_mask(valid, keep, rng)
+            share = keep if cfg.iid_keep_min is None else log_uniform(min(cfg.iid_keep_min, keep), keep, rng)
+            radio_mask = iid_radio_mask(valid, share, rng)
         elif flight_km is not None:
             radio_mask = trajectory_radio_mask(valid, grid, 1.0, rng, max_length_m=1000.0 * flight_km)
         else:
-            lo = min(cfg.trajectory_keep_min, keep)
-            share = math.exp(rng.uniform(math.log(lo), math.log(keep)))
+            share = log_uniform(min(cfg.trajectory_keep_min, keep), keep, rng)
             radio_mask = trajectory_radio_mask(valid, grid, share, rng)
         censored = cfg.floor_share > 0 and rng.random() < cfg.floor_share
         readings = scanner_readings(target, cfg.input_noise_db, rng, cfg.floor_gain_db if censored else None)
@@ -270,8 +283,9 @@ def calibrate_eta(
     at ``keep`` i.i.d., half through a 1 km flight), with the resulting statistics."""
     rng = np.random.default_rng(seed)
     errs, epi, ale = [], [], []
+    headline = validation_masks(cfg)
     for i in range(len(maps.target)):
-        x, target, valid = make_inputs(maps, np.array([i]), keep, cfg, grid, rng, flight_km=VALIDATION_FLIGHT_KM)
+        x, target, valid = make_inputs(maps, np.array([i]), keep, headline, grid, rng, flight_km=VALIDATION_FLIGHT_KM)
         mean, e, a = model.predict(x[0], cfg.eval_samples)
         v = valid[0].bool()
         errs.append(((mean - target[0]) ** 2)[v].numpy())
@@ -421,7 +435,15 @@ def validation_inputs(val: MapSet, cfg: TrainConfig, grid: Any) -> tuple[torch.T
     curriculum's rate: half the maps at 2 % i.i.d., half through a 1 km flight, with the
     same masks every epoch (a fixed seed)."""
     rng = np.random.default_rng(12345)
-    return make_inputs(val, np.arange(len(val.target)), VALIDATION_KEEP, cfg, grid, rng, flight_km=VALIDATION_FLIGHT_KM)
+    idx = np.arange(len(val.target))
+    return make_inputs(val, idx, VALIDATION_KEEP, validation_masks(cfg), grid, rng, flight_km=VALIDATION_FLIGHT_KM)
+
+
+def validation_masks(cfg: TrainConfig) -> TrainConfig:
+    """``cfg`` with the validation's mask mix, whatever the training's: half i.i.d. at the
+    given rate, half flights. Before, a run with ``trajectory_mask_prob=0`` was validated, and
+    its η fitted, on i.i.d. masks alone."""
+    return replace(cfg, trajectory_mask_prob=0.5, iid_keep_min=None)
 
 
 def masked_rmse(mean: torch.Tensor, target: torch.Tensor, valid: torch.Tensor) -> float:
