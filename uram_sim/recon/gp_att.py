@@ -8,18 +8,21 @@ that matter to it instead of one pooled summary. Here:
 - the **context** is the episode's observed cells, each a position and a value;
 - the **targets** are all the cells of the grid;
 - a **deterministic path**: self-attention over the context, then cross-attention from each
-  target's position to it, with weights that fall with distance (:class:`LaplaceAttention`);
+  target's position to it, with weights that fall with distance, and each head's nearness
+  of the context (:class:`LaplaceAttention`);
 - a **latent path**: a global Gaussian ``z`` from the mean of the context's encodings (the
   neural process's own; self-attention there over context and targets together made a
   training step three times slower), for what the samples leave open about the whole field;
-- a **decoder** maps (target position, attended context, ``z``) to a mean and a variance.
+- a **decoder** maps (target position, attended context, nearness, ``z``) to a mean and a
+  variance.
 
 Positions enter as Fourier features of the cell centre (metric: the map's extent spans
 [−1, 1] on every axis). The belief's epistemic variance is the spread of the decoder's mean
 over ``samples`` draws of ``z``; its aleatoric variance is the decoder's mean variance.
 Training maximises the neural process's evidence lower bound on the training maps. The
 masks are the UNet trainer's (i.i.d. and flight-shaped, 2 dB noise, half censored at the
-scanner's floor), with the share of observed cells drawn for each minibatch.
+scanner's floor), with the share of observed cells drawn for each minibatch, from a single
+cell up (``ATTConfig.sparse_share``).
 """
 
 from __future__ import annotations
