@@ -3,10 +3,11 @@
 A closed-loop episode starts from one sample, and the planners and the policy's reward
 (``uram_sim.envs.radio_mapping``) act on Σ, the uncertainty summed over the valid cells. A
 reconstructor whose Σ rises as it learns more gives them no signal. This diagnostic flies a
-random polyline over each of the offline benchmark's test fields (straight legs of 20–80 m,
-each on one altitude layer, sampled every metre as the scanner samples at 10 Hz and 10 m/s),
-and reconstructs from the first n cells it visits, n = 1, 3, 10, 30, 100, 300. The readings
-are the benchmark's: 2 dB noise, censored at the scanner's −120 dB floor as in closed loop.
+random flight over each of the offline benchmark's test fields (the benchmark's own,
+:func:`uram_sim.recon.masks.flight_legs`: straight legs of 20–80 m at random altitudes,
+sampled every metre as the scanner samples at 10 Hz and 10 m/s), and reconstructs from the
+first n cells it visits, n = 1, 3, 10, 30, 100, 300. The readings are the benchmark's (2 dB
+noise), censored at the scanner's sensitivity (−120 dB) as in closed loop.
 
 Writes ``rows.csv`` (one row per field, n and reconstructor: Σ, RMSE) and ``summary.md``
 (per reconstructor and n: the median and mean of Σ(n)/Σ(1) over the fields, the share of
@@ -20,15 +21,15 @@ reports' "Σ reduction" is one minus the mean ratio at the episode's end.
 from __future__ import annotations
 
 import argparse
-import math
 from pathlib import Path
 
 import numpy as np
 
-from uram_sim.bench.recon_offline import benchmark_fields
+from uram_sim.bench.recon_offline import OfflineBenchConfig, benchmark_fields
 from uram_sim.fileio import atomic_write_csv, atomic_write_text
+from uram_sim.radio.scanner import ScannerConfig
 from uram_sim.recon.belief import Observation
-from uram_sim.recon.masks import scanner_readings
+from uram_sim.recon.masks import flight_legs, scanner_readings
 from uram_sim.recon.registry import make_reconstructor
 from uram_sim.recon.train import load_maps
 
@@ -36,29 +37,13 @@ COUNTS = (1, 3, 10, 30, 100, 300)
 
 
 def flight_cells(valid: np.ndarray, grid, rng: np.random.Generator, cells: int) -> list[tuple[int, int, int]]:
-    """The first ``cells`` distinct valid cells a random polyline visits, in order."""
-    x0, y0, x1, y1 = grid.extent_m
-    order: list[tuple[int, int, int]] = []
-    seen: set[tuple[int, int, int]] = set()
-    p = np.array([rng.uniform(x0, x1), rng.uniform(y0, y1)])
-    for _ in range(10_000):
+    """The first ``cells`` distinct valid cells a random flight (the benchmark's) visits, in order."""
+    order: dict[tuple[int, int, int], None] = {}
+    for leg in flight_legs(valid, grid, rng):
+        order.update(dict.fromkeys(map(tuple, leg.tolist())))
         if len(order) >= cells:
             break
-        layer = int(rng.integers(valid.shape[0]))
-        heading = rng.uniform(0, 2 * math.pi)
-        q = np.clip(p + rng.uniform(20, 80) * np.array([math.cos(heading), math.sin(heading)]), [x0, y0], [x1, y1])
-        for t in np.linspace(0, 1, max(2, int(np.linalg.norm(q - p)))):
-            x, y = p + t * (q - p)
-            cell = (
-                layer,
-                min(int((y - y0) / grid.cell_m), valid.shape[1] - 1),
-                min(int((x - x0) / grid.cell_m), valid.shape[2] - 1),
-            )
-            if valid[cell] and cell not in seen:
-                seen.add(cell)
-                order.append(cell)
-        p = q
-    return order[:cells]
+    return list(order)[:cells]
 
 
 def main() -> None:
@@ -76,7 +61,7 @@ def main() -> None:
     rows = []
     for done, i in enumerate(benchmark_fields(len(maps.target), args.fields), start=1):
         truth, valid = maps.target[i], maps.valid[i]
-        readings = scanner_readings(truth, 2.0, rng, -120.0)
+        readings = scanner_readings(truth, OfflineBenchConfig().noise_db, rng, ScannerConfig().sensitivity_dbm)
         order = flight_cells(valid, grid, rng, max(COUNTS))
         for n in COUNTS:
             mask = np.zeros(valid.shape, bool)

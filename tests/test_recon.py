@@ -56,6 +56,23 @@ def test_masks_keep_what_they_say():
     assert set(np.unique(blocks.mean(axis=1))) <= {0.0, 1.0}  # whole patches
 
 
+def test_flight_legs_are_the_flight_a_trajectory_mask_observes():
+    from uram_sim.recon.masks import flight_legs
+
+    valid = np.ones((2, 25, 25), bool)
+    valid[:, :5, :5] = False
+    legs = list(flight_legs(valid, GRID, np.random.default_rng(3), max_length_m=300.0))
+    cells = np.concatenate(legs)
+    assert valid[tuple(cells.T)].all()
+    # samples a metre apart: consecutive cells of a leg are neighbours or the same cell
+    for leg in legs:
+        assert (np.abs(np.diff(leg[:, 1:], axis=0)) <= 1).all()
+    flown = np.zeros(valid.shape, bool)
+    flown[tuple(cells.T)] = True
+    mask = trajectory_radio_mask(valid, GRID, 1.0, np.random.default_rng(3), max_length_m=300.0)
+    assert np.array_equal(mask, flown)
+
+
 def test_scanner_readings_are_noisy_and_censored_at_the_floor_as_the_scanner_reports_them(fixture_maps):
     from uram_sim.radio.field import RadioField
     from uram_sim.radio.scanner import ScannerConfig, SpectrumScanner

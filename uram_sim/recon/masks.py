@@ -13,6 +13,8 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
+from typing import Any
 
 import numpy as np
 
@@ -30,30 +32,29 @@ def iid_radio_mask(valid: np.ndarray, keep: float, rng: np.random.Generator) -> 
     return valid & (rng.random(valid.shape) < keep)
 
 
-def trajectory_radio_mask(
+def flight_legs(
     valid: np.ndarray,
     grid: GridSpec,
-    keep: float,
     rng: np.random.Generator,
     step_m: float = 1.0,
     segment_m: tuple[float, float] = (20.0, 80.0),
     layer_tolerance_m: float = 5.0,
     max_length_m: float = 20_000.0,
-) -> np.ndarray:
-    """Cells a random flight observes, until about ``keep`` of the valid cells are seen.
+) -> Iterator[np.ndarray]:
+    """The cells a random flight observes, one straight leg at a time, in the order flown.
 
-    The flight is a polyline of straight segments between random points of the scene at
-    random altitudes between the lowest and highest layer; it is sampled every
-    ``step_m`` (10 Hz at 10 m/s) and each sample marks the cell below it on its nearest
-    layer (within ``layer_tolerance_m``). Samples inside buildings are dropped.
+    The flight is a polyline of straight legs between random points of the scene at random
+    altitudes between the lowest and highest layer; it is sampled every ``step_m`` (10 Hz at
+    10 m/s) and each sample marks the cell below it on its nearest layer (within
+    ``layer_tolerance_m``). Samples inside buildings are dropped. Each leg yields its cells
+    ``(n, 3)`` as (layer, row, col), repeats included; the flight ends after ``max_length_m``
+    or when the caller stops. Draws from ``rng`` leg by leg, as the legs are asked for.
     """
-    mask = np.zeros(valid.shape, bool)
-    target = max(1, round(keep * valid.sum()))
     x0, y0, x1, y1 = grid.extent_m
     heights = np.asarray(grid.layer_heights_m)
     p = np.array([rng.uniform(x0, x1), rng.uniform(y0, y1), rng.uniform(heights.min(), heights.max())])
     flown = 0.0
-    while mask.sum() < target and flown < max_length_m:
+    while flown < max_length_m:
         heading = rng.uniform(0, 2 * math.pi)
         length = rng.uniform(*segment_m)
         q = p + length * np.array([math.cos(heading), math.sin(heading), 0.0])
@@ -65,11 +66,29 @@ def trajectory_radio_mask(
         near = np.abs(pts[:, 2] - heights[layer]) <= layer_tolerance_m
         col = np.clip(((pts[:, 0] - x0) / grid.cell_m).astype(int), 0, grid.shape[1] - 1)
         row = np.clip(((pts[:, 1] - y0) / grid.cell_m).astype(int), 0, grid.shape[0] - 1)
-        layer, row, col = layer[near], row[near], col[near]
-        ok = valid[layer, row, col]
-        mask[layer[ok], row[ok], col[ok]] = True
+        cells = np.stack([layer[near], row[near], col[near]], axis=1)
         flown += float(np.linalg.norm(q - p))
         p = q
+        yield cells[valid[cells[:, 0], cells[:, 1], cells[:, 2]]]
+
+
+def trajectory_radio_mask(
+    valid: np.ndarray,
+    grid: GridSpec,
+    keep: float,
+    rng: np.random.Generator,
+    max_length_m: float = 20_000.0,
+    **flight: Any,
+) -> np.ndarray:
+    """Cells a random flight (:func:`flight_legs`, with ``flight`` its other settings)
+    observes, until about ``keep`` of the valid cells are seen or it has flown
+    ``max_length_m``."""
+    mask = np.zeros(valid.shape, bool)
+    target = max(1, round(keep * valid.sum()))
+    for cells in flight_legs(valid, grid, rng, max_length_m=max_length_m, **flight):
+        mask[cells[:, 0], cells[:, 1], cells[:, 2]] = True
+        if mask.sum() >= target:
+            break
     return mask
 
 

@@ -283,7 +283,7 @@ def calibrate_eta(
     at ``keep`` i.i.d., half through a 1 km flight), with the resulting statistics."""
     rng = np.random.default_rng(seed)
     errs, epi, ale = [], [], []
-    headline = validation_masks(cfg)
+    headline = with_validation_masks(cfg)
     for i in range(len(maps.target)):
         x, target, valid = make_inputs(maps, np.array([i]), keep, headline, grid, rng, flight_km=VALIDATION_FLIGHT_KM)
         mean, e, a = model.predict(x[0], cfg.eval_samples)
@@ -436,10 +436,10 @@ def validation_inputs(val: MapSet, cfg: TrainConfig, grid: Any) -> tuple[torch.T
     same masks every epoch (a fixed seed)."""
     rng = np.random.default_rng(12345)
     idx = np.arange(len(val.target))
-    return make_inputs(val, idx, VALIDATION_KEEP, validation_masks(cfg), grid, rng, flight_km=VALIDATION_FLIGHT_KM)
+    return make_inputs(val, idx, VALIDATION_KEEP, with_validation_masks(cfg), grid, rng, flight_km=VALIDATION_FLIGHT_KM)
 
 
-def validation_masks(cfg: TrainConfig) -> TrainConfig:
+def with_validation_masks(cfg: TrainConfig) -> TrainConfig:
     """``cfg`` with the validation's mask mix, whatever the training's: half i.i.d. at the
     given rate, half flights. Before, a run with ``trajectory_mask_prob=0`` was validated, and
     its η fitted, on i.i.d. masks alone."""
