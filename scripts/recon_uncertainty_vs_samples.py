@@ -12,7 +12,7 @@ noise), censored at the scanner's sensitivity (−120 dB) as in closed loop.
 Writes ``rows.csv`` (one row per field, n and reconstructor: Σ, RMSE) and ``summary.md``
 (per reconstructor and n: the median and mean of Σ(n)/Σ(1) over the fields, the share of
 fields whose Σ rose since the previous n, and the mean RMSE), atomically. The closed-loop
-reports' "Σ reduction" is one minus the mean ratio at the episode's end.
+reports' "Σ reduction" is one minus the ratio at the episode's end, median (mean).
 
     .venv/bin/python scripts/recon_uncertainty_vs_samples.py --reconstructors gp_att,bayes_unet \\
         --fields 24 --out-dir docs/bench/recon-gp-att/sigma-vs-samples

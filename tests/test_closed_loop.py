@@ -10,7 +10,14 @@ import numpy as np
 import pytest
 from conftest import load_script
 
-from uram_sim.bench.closed_loop import ClosedLoopConfig, EpisodeStore, markdown_table, plan_tasks, run_closed_loop
+from uram_sim.bench.closed_loop import (
+    ClosedLoopConfig,
+    EpisodeStore,
+    markdown_table,
+    plan_tasks,
+    run_closed_loop,
+    summarize,
+)
 from uram_sim.envs import RadioMappingConfig, RadioMappingEnv
 from uram_sim.envs.rollout import run_episode
 from uram_sim.planning.planners import available_planners, make_planner
@@ -122,6 +129,20 @@ def test_markdown_table_has_the_papers_layout():
     lines = table.splitlines()
     assert "GP-DKL best / avg / worst | Bayesian UNet best / avg / worst" in lines[0]
     assert lines[2].startswith("| B = 1 km | Proposed (PPO) | 0.1000 / **0.2000** / 0.3000")
+
+
+def test_a_cells_sigma_reduction_is_not_led_by_an_episode_that_started_sure():
+    def row(sigma0, sigma):
+        keys = ("rmse", "crashed", "stuck", "distance_m", "steps", "wall_s")
+        return {"budget_km": 1.0, "planner": "ppo", "reconstructor": "gp_att", "sigma0": sigma0, "sigma": sigma} | {
+            k: 0.1 for k in keys
+        }
+
+    # four episodes halve Σ; one starts from a tiny Σ₀ and ends ten times higher
+    (cell,) = summarize([row(100.0, 50.0)] * 4 + [row(2.0, 20.0)])
+    assert cell["sigma_reduction_median"] == pytest.approx(0.5)
+    assert cell["sigma_reduction_avg"] == pytest.approx((4 * 0.5 - 9.0) / 5)
+    assert cell["sigma_rose"] == 1
 
 
 def test_the_demo_writes_a_video_a_verified_recording_and_a_summary(tmp_path):

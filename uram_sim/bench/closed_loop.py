@@ -11,7 +11,8 @@ reports are rewritten from that store at the end:
 
 - ``episodes.csv``: one row per episode;
 - ``cells.csv`` and ``summary.json``: per cell, best / average / worst RMSE (normalised and
-  dB), the mean's 95 % confidence interval, final Σ, crashes, flown distance, steps;
+  dB), the mean's 95 % confidence interval, final Σ, the median and mean of 1 − Σ/Σ₀ and
+  the episodes whose Σ rose, crashes, flown distance, steps;
 - ``table.md``: the paper's Table "RMSE for Budgets, Planners, and Reconstructors", then
   paired differences against the reference planner (same episodes, per episode);
 - ``rmse_vs_budget.png`` and ``rmse_vs_step.png`` (mean RMSE per decision step at the largest budget;
@@ -392,6 +393,8 @@ def summarize(rows: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
     out = []
     for (budget, planner, recon), rs in sorted(cells.items(), key=lambda kv: (kv[0][0], kv[0][1], kv[0][2])):
         rmse = np.array([r["rmse"] for r in rs])
+        # the mean of the ratios is led by episodes that start from a tiny Σ₀; the median is not
+        sigma_reduction = np.array([1 - r["sigma"] / max(r["sigma0"], 1e-12) for r in rs])
         out.append(
             {
                 "budget_km": budget,
@@ -406,7 +409,9 @@ def summarize(rows: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
                 "rmse_db_best": float(rmse.min() * CLIP_DB),
                 "rmse_db_worst": float(rmse.max() * CLIP_DB),
                 "sigma_final_avg": float(np.mean([r["sigma"] for r in rs])),
-                "sigma_reduction_avg": float(np.mean([1 - r["sigma"] / max(r["sigma0"], 1e-12) for r in rs])),
+                "sigma_reduction_avg": float(np.mean(sigma_reduction)),
+                "sigma_reduction_median": float(np.median(sigma_reduction)),
+                "sigma_rose": int(np.sum(sigma_reduction < 0)),
                 "crashes": int(sum(r["crashed"] for r in rs)),
                 "stuck": int(sum(r["stuck"] for r in rs)),
                 "distance_m_avg": float(np.mean([r["distance_m"] for r in rs])),
@@ -471,15 +476,16 @@ def write_reports(out: Path, rows: list[dict[str, Any]], cfg: ClosedLoopConfig) 
         f"(× {CLIP_DB:g} for dB); best / **avg** / worst over the cell's episodes.\n",
         markdown_table(cells, planners, recons),
         "\n## Per cell\n",
-        "| budget km | planner | reconstructor | episodes | RMSE avg ± 95 % CI | RMSE dB avg | final Σ | Σ reduction | "
-        "crashes | distance m (avg / max) |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| budget km | planner | reconstructor | episodes | RMSE avg ± 95 % CI | RMSE dB avg | final Σ | "
+        "Σ reduction, median (mean) | episodes whose Σ rose | crashes | distance m (avg / max) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for c in cells:
         text.append(
             f"| {c['budget_km']:g} | {c['planner']} | {c['reconstructor']} | {c['episodes']} | "
             f"{c['rmse_avg']:.4f} ± {c['rmse_ci95']:.4f} | {c['rmse_db_avg']:.2f} | {c['sigma_final_avg']:.1f} | "
-            f"{100 * c['sigma_reduction_avg']:.1f} % | {c['crashes']} | "
+            f"{100 * c['sigma_reduction_median']:.1f} % ({100 * c['sigma_reduction_avg']:.1f} %) | "
+            f"{c['sigma_rose']} | {c['crashes']} | "
             f"{c['distance_m_avg']:.0f} / {c['distance_m_max']:.0f} |"
         )
     if paired:
