@@ -4,8 +4,10 @@ The UNet is taken as a Gaussian-process prior with its mean and the covariance
 ``a·√(U(x)·U(x'))·Matérn-5/2(|x − x'| / ℓ)`` (U its uncertainty), and conditioned on the
 observed cells with the scanner noise. Printed per (mask, a, ℓ): RMSE (root of the mean
 squared per-field RMSE), 90 % coverage, Spearman and seconds per update, beside the UNet
-alone and, with ``--gp``, the plain GP on the same masks. The numbers are in
-``agents/bayes_unet/card.md``; it was not adopted.
+alone and, with ``--gp``, the plain GP on the same masks and two ways of combining it with
+the UNet (session 13): the GP fitted per episode, as the plain GP is, to the residuals of
+the samples to the UNet's mean, added to that mean; and the average of the two means. The
+numbers are in ``agents/bayes_unet/card.md``; none was adopted.
 
     .venv/bin/python scripts/recon_residual_kriging.py --fields 12 --gp
 """
@@ -14,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import time
+from dataclasses import replace
 
 import numpy as np
 import torch
@@ -83,6 +86,15 @@ def main() -> None:
             if gp is not None:
                 g = gp.reconstruct(obs)
                 results.setdefault((kind, "gp"), []).append(belief_metrics(g.mean, g.uncertainty, truth, valid))
+                residuals = replace(obs, radio=np.where(mask, obs.radio - belief.mean, 0).astype(np.float32))
+                t0 = time.perf_counter()
+                r = gp.reconstruct(residuals)
+                row = belief_metrics(belief.mean + r.mean, r.uncertainty, truth, valid)
+                results.setdefault((kind, "UNet + GP fitted to its residuals"), []).append(
+                    row | {"seconds": time.perf_counter() - t0}
+                )
+                average = belief_metrics(0.5 * (belief.mean + g.mean), g.uncertainty, truth, valid)
+                results.setdefault((kind, "mean of UNet and GP (GP's variance)"), []).append(average)
             for a, length in settings:
                 t0 = time.perf_counter()
                 mu, var = condition(obs, belief.mean, belief.uncertainty, a, length, noise)
