@@ -9,10 +9,11 @@ sampled every metre as the scanner samples at 10 Hz and 10 m/s), and reconstruct
 first n cells it visits, n = 1, 3, 10, 30, 100, 300. The readings are the benchmark's (2 dB
 noise), censored at the scanner's sensitivity (−120 dB) as in closed loop.
 
-Writes ``rows.csv`` (one row per field, n and reconstructor: Σ, RMSE) and ``summary.md``
-(per reconstructor and n: the median and mean of Σ(n)/Σ(1) over the fields, the share of
-fields whose Σ rose since the previous n, and the mean RMSE), atomically. The closed-loop
-reports' "Σ reduction" is one minus the ratio at the episode's end, median (mean).
+Writes ``rows.csv`` (one row per field, n and reconstructor: Σ, RMSE, the 90 % interval's
+coverage, Spearman) and ``summary.md`` (per reconstructor and n: the median and mean of
+Σ(n)/Σ(1) over the fields, the share of fields whose Σ rose since the previous n, the mean
+RMSE, and the 90 % interval's coverage, mean and worst over the fields), atomically. The
+closed-loop reports' "Σ reduction" is one minus the ratio at the episode's end, median (mean).
 
     .venv/bin/python scripts/recon_uncertainty_vs_samples.py --reconstructors gp_att,bayes_unet \\
         --fields 24 --out-dir docs/bench/recon-gp-att/sigma-vs-samples
@@ -25,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from uram_sim.bench.recon_offline import OfflineBenchConfig, benchmark_fields
+from uram_sim.bench.recon_offline import OfflineBenchConfig, belief_metrics, benchmark_fields
 from uram_sim.fileio import atomic_write_csv, atomic_write_text
 from uram_sim.radio.scanner import ScannerConfig
 from uram_sim.recon.belief import Observation
@@ -75,16 +76,17 @@ def main() -> None:
             )
             for spec, rec in recs.items():
                 belief = rec.reconstruct(obs)
-                rmse = float(np.sqrt(np.mean((belief.mean - truth)[valid] ** 2)))
+                metrics = belief_metrics(belief.mean, belief.uncertainty, truth, valid)
                 rows.append(
-                    {"map": i, "n": n, "reconstructor": spec, "sigma": belief.total_uncertainty(valid), "rmse": rmse}
+                    {"map": i, "n": n, "reconstructor": spec, "sigma": belief.total_uncertainty(valid)}
+                    | {k: metrics[k] for k in ("rmse", "coverage90", "spearman")}
                 )
         print(f"field {done}/{args.fields}", flush=True)
 
     lines = [
         "| reconstructor | n | median Σ(n)/Σ(1) | mean Σ(n)/Σ(1) | fields where Σ rose since the previous n "
-        "| mean RMSE |",
-        "|---|---|---|---|---|---|",
+        "| mean RMSE | 90 % interval's coverage, mean (worst field) |",
+        "|---|---|---|---|---|---|---|",
     ]
     for spec in recs:
         sigma = {(r["map"], r["n"]): r["sigma"] for r in rows if r["reconstructor"] == spec}
@@ -92,8 +94,13 @@ def main() -> None:
         for k, n in enumerate(COUNTS):
             ratios = [sigma[m, n] / sigma[m, 1] for m in fields]
             rose = "–" if k == 0 else f"{np.mean([sigma[m, n] > sigma[m, COUNTS[k - 1]] for m in fields]):.0%}"
-            rmse = np.mean([r["rmse"] for r in rows if r["reconstructor"] == spec and r["n"] == n])
-            lines.append(f"| {spec} | {n} | {np.median(ratios):.2f} | {np.mean(ratios):.2f} | {rose} | {rmse:.4f} |")
+            these = [r for r in rows if r["reconstructor"] == spec and r["n"] == n]
+            rmse = np.mean([r["rmse"] for r in these])
+            coverage = [r["coverage90"] for r in these]
+            lines.append(
+                f"| {spec} | {n} | {np.median(ratios):.2f} | {np.mean(ratios):.2f} | {rose} | {rmse:.4f} "
+                f"| {np.mean(coverage):.0%} ({min(coverage):.0%}) |"
+            )
     out = Path(args.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_csv(out / "rows.csv", rows)

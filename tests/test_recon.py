@@ -502,9 +502,13 @@ def test_gp_dkl_pretrains_and_conditions_on_samples(tmp_path, fixture_maps):
 def test_gp_att_trains_on_samples_alone_and_conditions_on_them(tmp_path, fixture_maps):
     from uram_sim.recon.gp_att import ATTConfig, save_gp_att, train_gp_att
 
-    cfg = ATTConfig(dim=32, steps=600, batch_size=8, targets_per_map=256, keep_range=(0.03, 0.1), learning_rate=2e-3)
+    # the predictive's likelihood starts slower than the ELBO: at 600 steps it had not yet
+    # learnt to attend on some seeds, at 1000 it has on every seed tried
+    cfg = ATTConfig(
+        dim=32, steps=1000, batch_size=8, targets_per_map=256, keep_range=(0.03, 0.1), learning_rate=2e-3, ml_samples=4
+    )
     model, log = train_gp_att(fixture_maps, GRID, cfg)
-    assert log[-1]["step"] == 600 and log[-1]["loss"] < log[0]["loss"]
+    assert log[-1]["step"] == 1000 and log[-1]["loss"] < log[0]["loss"]
     path = tmp_path / "gp_att.pt"
     save_gp_att(model, path)
     rec = make_reconstructor("gp_att", model_path=path)
@@ -548,6 +552,30 @@ def test_gp_att_attention_tells_how_near_the_samples_are():
     _, near_all = attention(targets, context, h, torch.tensor([[False, False, False]]))
     assert (near_two[0, 0] > near_one[0, 0]).all()
     assert torch.isclose(near_all[0, 0, 0], near_two[0, 0, 0], atol=1e-6)
+
+
+def test_gp_att_ml_objective_scores_the_predictive_and_refuses_unknown_objectives():
+    from uram_sim.recon.gp_att import ATTConfig, AttentiveNP, TrainingBatch, _nll, objective_elbo, objective_ml
+
+    cfg = ATTConfig(dim=16, ml_samples=5)
+    torch.manual_seed(0)
+    model = AttentiveNP(cfg)
+    context, targets = torch.rand(2, 3, 3) * 2 - 1, torch.rand(2, 4, 3) * 2 - 1
+    c_val, t_val = torch.rand(2, 3), torch.rand(2, 4)
+    c_pad = torch.tensor([[False, False, False], [False, True, True]])
+    scored = torch.tensor([[1.0, 1.0, 1.0, 1.0], [1.0, 1.0, 0.0, 0.0]])
+    ce, te = model.encode_position(context), model.encode_position(targets)
+    batch = TrainingBatch(ce, c_val, c_pad, te, t_val, model.attend(ce, c_val, c_pad, te), scored)
+    with torch.no_grad():
+        model.decoder[0].weight[:, -cfg.latent :] = 0.0  # a decoder that ignores z
+    # then the mixture over draws is one Gaussian per cell, whatever the draws
+    mean, logvar = model.decode(te, batch.r, torch.zeros(2, cfg.latent))
+    per_cell = ((_nll(t_val, mean, logvar) * scored).sum(1) / scored.sum(1)).mean()
+    assert torch.isclose(objective_ml(model, cfg, batch), per_cell, atol=1e-5)
+    # the ELBO adds the KL divergence of the posterior from the prior, which is never negative
+    assert objective_elbo(model, cfg, batch) >= per_cell - 1e-5
+    with pytest.raises(ValueError, match="objective"):
+        ATTConfig(objective="map")
 
 
 def test_gp_att_refuses_weights_of_another_network(tmp_path):

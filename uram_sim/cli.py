@@ -397,7 +397,8 @@ def cmd_train_gp_att(args: argparse.Namespace) -> None:
 
     torch.set_num_threads(args.threads)
     maps, grid = load_maps(args.dataset)
-    model, log = train_gp_att(maps, grid, ATTConfig(steps=args.steps, seed=args.seed), progress=True)
+    config = ATTConfig(steps=args.steps, objective=args.objective, seed=args.seed)
+    model, log = train_gp_att(maps, grid, config, progress=True)
     out = Path(args.out_dir)
     save_gp_att(model, out / "model.pt", {"dataset": args.dataset, "train_maps": len(maps.target), "log": log})
     atomic_write_csv(out / "log.csv", log)
@@ -722,6 +723,9 @@ def build_parser() -> argparse.ArgumentParser:
     tatt.add_argument("--dataset", default="uram-150")
     tatt.add_argument("--out-dir", default="agents/gp_att")
     tatt.add_argument("--steps", type=int, default=5000, help="training steps (ATTConfig.steps)")
+    tatt.add_argument(
+        "--objective", choices=("ml", "elbo"), default="ml", help="the predictive's likelihood or the ELBO (ATTConfig)"
+    )
     tatt.add_argument("--threads", type=int, default=2)
     tatt.add_argument("--seed", type=int, default=0)
     tatt.set_defaults(func=cmd_train_gp_att)

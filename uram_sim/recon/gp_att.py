@@ -19,10 +19,12 @@ that matter to it instead of one pooled summary. Here:
 Positions enter as Fourier features of the cell centre (metric: the map's extent spans
 [−1, 1] on every axis). The belief's epistemic variance is the spread of the decoder's mean
 over ``samples`` draws of ``z``; its aleatoric variance is the decoder's mean variance.
-Training maximises the neural process's evidence lower bound on the training maps. The
-masks are the UNet trainer's (i.i.d. and flight-shaped, 2 dB noise, half censored at the
-scanner's floor), with the share of observed cells drawn for each minibatch, from a single
-cell up (``ATTConfig.sparse_share``).
+Training maximises the likelihood of the training maps' cells under that same mixture over
+draws of ``z`` given the context (``ATTConfig.objective``); under the neural process's
+evidence lower bound, whose ``z`` has seen the targets, GP-ATT came out too sure of itself
+from a few samples. The masks are the UNet trainer's (i.i.d. and flight-shaped, 2 dB noise,
+half censored at the scanner's floor), with the share of observed cells drawn for each
+minibatch, from a single cell up (``ATTConfig.sparse_share``).
 """
 
 from __future__ import annotations
@@ -31,7 +33,7 @@ import math
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
@@ -44,6 +46,7 @@ from uram_sim.recon.storage import save_torch
 
 DEFAULT_MODEL = Path(__file__).resolve().parents[2] / "agents" / "gp_att" / "model.pt"
 LOGVAR_RANGE = (-12.0, 0.0)  # values live in [0, 1]: a variance above 1 says nothing more
+OBJECTIVES = ("ml", "elbo")
 
 
 @dataclass(frozen=True)
@@ -66,6 +69,12 @@ class ATTConfig:
         batch_size: Maps per training step.
         steps: Training steps.
         learning_rate: Adam's initial step; cosine annealing to 0.
+        objective: ``"ml"``: the predictive's likelihood, with ``z`` drawn from its prior given
+            the context alone (Foong et al., NeurIPS 2020), as at inference; ``"elbo"``: the
+            evidence lower bound, with ``z`` drawn from its posterior given the targets too.
+            Under the ELBO the decoder learnt to trust a ``z`` that had seen the targets, and
+            from one sample GP-ATT was far too sure.
+        ml_samples: Draws of ``z`` per map under ``"ml"``.
         seed: Seed of the masks, the draws of ``z`` and the initialisation.
     """
 
@@ -82,7 +91,15 @@ class ATTConfig:
     batch_size: int = 16
     steps: int = 5000
     learning_rate: float = 5e-4
+    objective: str = "ml"
+    ml_samples: int = 8
     seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.objective not in OBJECTIVES:
+            raise ValueError(f"ATTConfig.objective must be one of {OBJECTIVES}, got {self.objective!r}")
+        if self.ml_samples < 1:
+            raise ValueError(f"ATTConfig.ml_samples must be at least 1, got {self.ml_samples}")
 
 
 def _mlp(n_in: int, dim: int, n_out: int) -> nn.Sequential:
@@ -240,17 +257,8 @@ def train_gp_att(
         c_pos, c_val, c_pad = _padded(context)
         t_pos, t_val, t_pad = _padded(targets)
         ce, te = model.encode_position(c_pos), model.encode_position(t_pos)
-        prior_mu, prior_sd = model.latent(ce, c_val, c_pad)
-        both = (torch.cat(pair, 1) for pair in ((ce, te), (c_val, t_val), (c_pad, t_pad)))
-        post_mu, post_sd = model.latent(*both)
-        z = post_mu + post_sd * torch.randn_like(post_sd)
-        mean, logvar = model.decode(te, model.attend(ce, c_val, c_pad, te), z)
-        nll = 0.5 * ((t_val - mean) ** 2 * torch.exp(-logvar) + logvar + math.log(2 * math.pi))
-        scored = (~t_pad).float()
-        kl = torch.distributions.kl_divergence(
-            torch.distributions.Normal(post_mu, post_sd), torch.distributions.Normal(prior_mu, prior_sd)
-        ).sum(-1)
-        loss = ((nll * scored).sum(1) / scored.sum(1) + kl / scored.sum(1)).mean()
+        batch = TrainingBatch(ce, c_val, c_pad, te, t_val, model.attend(ce, c_val, c_pad, te), (~t_pad).float())
+        loss = (objective_ml if cfg.objective == "ml" else objective_elbo)(model, cfg, batch)
         opt.zero_grad()
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
@@ -263,6 +271,58 @@ def train_gp_att(
             if progress:
                 print(f"gp-att step {row['step']}: loss {row['loss']:.4f} ({row['seconds']} s)", flush=True)
     return model.eval(), log
+
+
+def _nll(t_val: torch.Tensor, mean: torch.Tensor, logvar: torch.Tensor) -> torch.Tensor:
+    return 0.5 * ((t_val - mean) ** 2 * torch.exp(-logvar) + logvar + math.log(2 * math.pi))
+
+
+class TrainingBatch(NamedTuple):
+    """One training step's maps, padded: encoded context positions ``ce`` ``(B, N, ·)``, their
+    values and padding; encoded target positions ``te`` ``(B, T, ·)`` and values; the
+    deterministic path's view ``r`` of the context from each target; ``scored`` (1 on real
+    targets, 0 on padding)."""
+
+    ce: torch.Tensor
+    c_val: torch.Tensor
+    c_pad: torch.Tensor
+    te: torch.Tensor
+    t_val: torch.Tensor
+    r: torch.Tensor
+    scored: torch.Tensor
+
+
+def objective_ml(model: AttentiveNP, cfg: ATTConfig, batch: TrainingBatch) -> torch.Tensor:
+    """Negative log-likelihood of the scored cells under the predictive, a mixture over
+    ``ml_samples`` draws of ``z`` from its prior given the context, per scored cell."""
+    k, (b, t) = cfg.ml_samples, batch.te.shape[:2]
+    prior_mu, prior_sd = model.latent(batch.ce, batch.c_val, batch.c_pad)
+    z = prior_mu[:, None] + prior_sd[:, None] * torch.randn((b, k, prior_mu.shape[-1]))
+    # the draws of a map side by side: (B·K, T)
+    mean, logvar = model.decode(batch.te.repeat_interleave(k, 0), batch.r.repeat_interleave(k, 0), z.reshape(b * k, -1))
+    nll = _nll(batch.t_val.repeat_interleave(k, 0), mean, logvar).reshape(b, k, t)
+    joint = (nll * batch.scored[:, None]).sum(-1)
+    # log of the mean over draws of each map's joint likelihood of its targets
+    log_likelihood = torch.logsumexp(-joint, dim=1) - math.log(k)
+    return (-log_likelihood / batch.scored.sum(1)).mean()
+
+
+def objective_elbo(model: AttentiveNP, cfg: ATTConfig, batch: TrainingBatch) -> torch.Tensor:
+    """The negative evidence lower bound per scored cell: the NLL under ``z`` from its
+    posterior given context and targets, plus the KL divergence to its prior given the
+    context alone (the neural process's own objective)."""
+    prior_mu, prior_sd = model.latent(batch.ce, batch.c_val, batch.c_pad)
+    post_mu, post_sd = model.latent(
+        torch.cat([batch.ce, batch.te], 1),
+        torch.cat([batch.c_val, batch.t_val], 1),
+        torch.cat([batch.c_pad, batch.scored == 0], 1),
+    )
+    z = post_mu + post_sd * torch.randn_like(post_sd)
+    mean, logvar = model.decode(batch.te, batch.r, z)
+    kl = torch.distributions.kl_divergence(
+        torch.distributions.Normal(post_mu, post_sd), torch.distributions.Normal(prior_mu, prior_sd)
+    ).sum(-1)
+    return (((_nll(batch.t_val, mean, logvar) * batch.scored).sum(1) + kl) / batch.scored.sum(1)).mean()
 
 
 def save_gp_att(model: AttentiveNP, path: str | Path, stats: dict[str, Any] | None = None) -> None:
@@ -288,6 +348,7 @@ class GPATTReconstructor:
             raise FileNotFoundError(f"{p}: no trained GP-ATT; train it with `uram-sim train gp-att`")
         record = torch.load(p, weights_only=False, map_location="cpu")
         doc = {k: tuple(v) if isinstance(v, list) else v for k, v in record["config"].items()}
+        doc.setdefault("objective", "elbo")  # weights saved before it was recorded were trained so
         self.model = AttentiveNP(ATTConfig(**doc)).eval()
         try:
             self.model.load_state_dict(record["state_dict"])
