@@ -485,8 +485,13 @@ def test_gp_dkl_pretrains_and_conditions_on_samples(tmp_path, fixture_maps):
     err = np.sqrt(np.mean((belief.mean - target)[valid] ** 2))
     assert err < np.sqrt(np.mean((target[valid] - target[valid].mean()) ** 2))
     assert belief.epistemic_var[obs.radio_observed].mean() < belief.epistemic_var[~obs.radio_observed & valid].mean()
-    # the per-episode refit raises the samples' marginal likelihood above the pretrained kernel's
-    from uram_sim.recon.gp_dkl import _inputs, gp_log_marginal
+    # the training maps' mean level is kept with the weights, and a map's own is integrated out
+    level, level_var = rec.model.mean_prior
+    levels = [t[v].mean() for t, v in zip(fixture_maps.target, fixture_maps.valid, strict=True)]
+    assert level == pytest.approx(np.mean(levels)) and level_var == pytest.approx(np.var(levels))
+    # the unknown mean level widens the belief where the samples say little about it, and
+    # never past the prior's variance (the kernel's signal and the level's)
+    from uram_sim.recon.gp_dkl import _inputs, gp_log_marginal, gp_posterior
 
     heights = torch.tensor(GRID.layer_heights_m, dtype=torch.float32)
     with torch.no_grad():
@@ -494,9 +499,28 @@ def test_gp_dkl_pretrains_and_conditions_on_samples(tmp_path, fixture_maps):
         idx = [torch.from_numpy(a) for a in np.nonzero(obs.radio_observed)]
         x = _inputs(phi, *idx, heights, GRID.cell_m, GRID.shape).double()
         y = torch.from_numpy(obs.radio[obs.radio_observed]).double()
-        refit = gp_log_marginal(rec._episode_kernel(x, y), x, y)
+        kernel = rec.model.kernel.double()
+        cells = [torch.from_numpy(a.ravel()) for a in np.indices(target.shape)]
+        everywhere = _inputs(phi, *cells, heights, GRID.cell_m, GRID.shape).double()
+        _, known = gp_posterior(kernel, x, y, everywhere, level)
+        mean, unknown = gp_posterior(kernel, x, y, everywhere, level, level_var)
+    assert (unknown >= known - 1e-9).all() and (unknown > known).any()
+    assert (unknown <= kernel.log_outputscale.exp() + level_var + 1e-9).all()
+    assert np.allclose(mean.numpy().reshape(target.shape), belief.mean, atol=1e-5)
+    # the per-episode refit, still an option, raises the samples' marginal likelihood above
+    # the pretrained kernel's
+    refitting = make_reconstructor("gp_dkl", model_path=path, fit_steps=40)
+    with torch.no_grad():
+        refit = gp_log_marginal(refitting._episode_kernel(x, y), x, y)
         pretrained = gp_log_marginal(rec.model.kernel.double(), x, y)
     assert refit > pretrained
+    assert np.isfinite(refitting.reconstruct(obs).mean).all()
+    # weights saved before the mean level was kept name the command that makes new ones
+    record = torch.load(path, weights_only=False)
+    del record["mean_prior"]
+    torch.save(record, tmp_path / "old.pt")
+    with pytest.raises(ValueError, match="uram-sim train gp-dkl"):
+        make_reconstructor("gp_dkl", model_path=tmp_path / "old.pt")
 
 
 def test_gp_att_trains_on_samples_alone_and_conditions_on_them(tmp_path, fixture_maps):

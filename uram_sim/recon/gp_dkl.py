@@ -6,9 +6,11 @@ height map (and its mask) sampled at the cell, so two cells are alike when their
 surroundings are; the raw coordinates keep the smooth distance decay. Pretraining
 maximises the GP marginal likelihood of random subsets of cells of training maps (the
 feature extractor, the kernel and the noise are shared across maps; the constant mean
-is each map's sample mean). At inference the kernel's length scales, signal and noise
-start from the pretrained values and are refitted to the episode's samples (φ fixed),
-then the episode's observed cells condition the GP.
+is each map's sample mean). Pretraining also keeps the mean and the variance of the
+training maps' mean levels: at inference a map's constant mean is unknown, Gaussian with
+those moments, and integrated out, so the posterior variance carries it. The episode's
+observed cells then condition the GP under the pretrained kernel (optionally refitted to
+them first, ``fit_steps``).
 """
 
 from __future__ import annotations
@@ -116,6 +118,8 @@ class GPDKL(nn.Module):
         self.config = cfg = config or DKLConfig()
         self.cnn = FeatureCNN(cfg.features, cfg.width)
         self.kernel = DeepKernel(cfg.features)
+        # mean and variance of a map's mean level over the training maps (set by pretraining)
+        self.mean_prior: tuple[float, float] | None = None
 
     def features(self, height_m: np.ndarray, height_observed: np.ndarray) -> torch.Tensor:
         x = torch.from_numpy(np.stack([height_m / HEIGHT_SCALE_M, height_observed.astype(np.float32)])[None]).float()
@@ -123,16 +127,23 @@ class GPDKL(nn.Module):
 
 
 def gp_posterior(
-    kernel: DeepKernel, train_x: torch.Tensor, train_y: torch.Tensor, test_x: torch.Tensor, mean: torch.Tensor
+    kernel: DeepKernel,
+    train_x: torch.Tensor,
+    train_y: torch.Tensor,
+    test_x: torch.Tensor,
+    mean: torch.Tensor | float,
+    mean_var: float = 0.0,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Exact GP posterior mean and latent variance at ``test_x`` under ``kernel``."""
-    k_tt = kernel(train_x, train_x) + kernel.noise * torch.eye(len(train_x), dtype=train_x.dtype)
+    """Exact GP posterior mean and latent variance at ``test_x`` under ``kernel``, with a
+    constant mean ``mean`` known to within a Gaussian of variance ``mean_var`` (integrated
+    out: a constant ``mean_var`` added to the kernel; 0: known exactly)."""
+    k_tt = kernel(train_x, train_x) + mean_var + kernel.noise * torch.eye(len(train_x), dtype=train_x.dtype)
     chol = torch.linalg.cholesky(k_tt)
-    k_ts = kernel(train_x, test_x)
+    k_ts = kernel(train_x, test_x) + mean_var
     alpha = torch.cholesky_solve((train_y - mean)[:, None], chol)
     v = torch.linalg.solve_triangular(chol, k_ts, upper=False)
     post_mean = mean + (k_ts.T @ alpha)[:, 0]
-    post_var = (kernel.log_outputscale.exp() - (v * v).sum(0)).clamp_min(1e-8)
+    post_var = (kernel.log_outputscale.exp() + mean_var - (v * v).sum(0)).clamp_min(1e-8)
     return post_mean, post_var
 
 
@@ -169,26 +180,34 @@ def pretrain_gp_dkl(maps: Any, grid: Any, config: DKLConfig | None = None, progr
         opt.step()
         if progress and step % 100 == 0:
             print(f"gp-dkl pretraining step {step}: -log p / n = {loss.item():.4f}")
+    levels = np.array([t[v].mean() for t, v in zip(maps.target, maps.valid, strict=True)])
+    model.mean_prior = (float(levels.mean()), float(levels.var()))
     return model
 
 
 def save_gp_dkl(model: GPDKL, path: str | Path, stats: dict[str, Any] | None = None) -> None:
-    save_torch({"state_dict": model.state_dict(), "config": asdict(model.config), "stats": stats or {}}, path)
+    record = {"state_dict": model.state_dict(), "config": asdict(model.config), "stats": stats or {}}
+    save_torch(record | {"mean_prior": model.mean_prior}, path)
 
 
 @register_reconstructor("gp_dkl", weights_arg="model_path")
 class GPDKLReconstructor:
     """GP-DKL conditioned on the episode's observed cells.
 
-    The pretrained kernel is the starting point; its length scales, signal and noise
-    variance are then refitted to the episode's samples by marginal likelihood (``fit_steps``
-    Adam steps, the feature CNN fixed), as the plain GP fits its own, so the deep kernel
-    adds what the buildings tell without losing the per-episode fit.
+    The pretrained kernel conditions on the samples as it is, and the map's constant mean is
+    integrated out under the training maps' prior (:class:`GPDKL`'s ``mean_prior``). Until
+    session 13 the kernel's length scales, signal and noise were refitted to each episode's
+    samples by marginal likelihood, with the samples' mean as the constant mean, as the
+    plain GP fits its own. Along a flight that made it far too sure: its first samples are a
+    metre apart and alike, the fit drove the signal variance down, and from three samples
+    the 90 % interval covered 56 % of the cells (86–88 % now, and the RMSE is lower).
 
     Args:
         model_path: A ``model.pt`` written by :func:`save_gp_dkl`.
         max_points: Observed cells beyond this are subsampled.
-        fit_steps: Per-episode refitting steps of the kernel hyperparameters (0: as pretrained).
+        fit_steps: Per-episode refitting steps of the kernel hyperparameters by marginal
+            likelihood, the constant mean then taken as the samples' mean (0: as pretrained,
+            the mean integrated out).
         learning_rate: Adam step size of the refit.
     """
 
@@ -198,7 +217,7 @@ class GPDKLReconstructor:
         self,
         model_path: str | Path = DEFAULT_MODEL,
         max_points: int = 3000,
-        fit_steps: int = 40,
+        fit_steps: int = 0,
         learning_rate: float = 0.05,
     ) -> None:
         p = Path(model_path)
@@ -207,7 +226,13 @@ class GPDKLReconstructor:
         record = torch.load(p, weights_only=False, map_location="cpu")
         self.model = GPDKL(DKLConfig(**record["config"]))
         self.model.load_state_dict(record["state_dict"])
+        self.model.mean_prior = record.get("mean_prior")
         self.model.eval()
+        if fit_steps <= 0 and self.model.mean_prior is None:
+            raise ValueError(
+                f"{p}: pretrained before GP-DKL kept the training maps' mean level; pretrain it again "
+                "with `uram-sim train gp-dkl`, or pass fit_steps > 0 to refit each episode as before"
+            )
         self.max_points = max_points
         self.fit_steps = fit_steps
         self.learning_rate = learning_rate
@@ -245,7 +270,11 @@ class GPDKLReconstructor:
         test_x = _inputs(phi, all_l, all_r, all_c, heights, g.cell_m, g.shape)
         train_x, y = train_x.double(), y.double()
         kernel = self._episode_kernel(train_x, y)
-        mean, var = gp_posterior(kernel, train_x, y, test_x.double(), y.mean())
+        if self.fit_steps > 0:
+            mean, var = gp_posterior(kernel, train_x, y, test_x.double(), y.mean())
+        else:
+            level, level_var = self.model.mean_prior
+            mean, var = gp_posterior(kernel, train_x, y, test_x.double(), level, level_var)
         noise = float(kernel.noise)
         return Belief(
             mean.numpy().reshape(shape).astype(np.float32),
