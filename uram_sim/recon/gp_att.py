@@ -46,7 +46,7 @@ from uram_sim.recon.storage import save_torch
 
 DEFAULT_MODEL = Path(__file__).resolve().parents[2] / "agents" / "gp_att" / "model.pt"
 LOGVAR_RANGE = (-12.0, 0.0)  # values live in [0, 1]: a variance above 1 says nothing more
-OBJECTIVES = ("ml", "elbo")
+OBJECTIVES = ("ml", "elbo")  # the training losses: objective_ml and objective_elbo
 
 
 @dataclass(frozen=True)

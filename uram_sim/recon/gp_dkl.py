@@ -186,8 +186,8 @@ def pretrain_gp_dkl(maps: Any, grid: Any, config: DKLConfig | None = None, progr
 
 
 def save_gp_dkl(model: GPDKL, path: str | Path, stats: dict[str, Any] | None = None) -> None:
-    record = {"state_dict": model.state_dict(), "config": asdict(model.config), "stats": stats or {}}
-    save_torch(record | {"mean_prior": model.mean_prior}, path)
+    record = {"state_dict": model.state_dict(), "config": asdict(model.config), "mean_prior": model.mean_prior}
+    save_torch(record | {"stats": stats or {}}, path)
 
 
 @register_reconstructor("gp_dkl", weights_arg="model_path")
@@ -236,11 +236,13 @@ class GPDKLReconstructor:
         self.max_points = max_points
         self.fit_steps = fit_steps
         self.learning_rate = learning_rate
+        # the pretrained kernel in float64, made once: without a refit every update uses it as is
+        self._kernel = copy.deepcopy(self.model.kernel).double()
 
     def _episode_kernel(self, train_x: torch.Tensor, y: torch.Tensor) -> DeepKernel:
-        kernel = copy.deepcopy(self.model.kernel).double()
         if self.fit_steps <= 0:
-            return kernel
+            return self._kernel
+        kernel = copy.deepcopy(self._kernel)
         opt = torch.optim.Adam(kernel.parameters(), lr=self.learning_rate)
         with torch.enable_grad():
             for _ in range(self.fit_steps):
