@@ -203,7 +203,8 @@ def test_retrained_weights_fly_again_only_the_episodes_that_loaded_them(tmp_path
     summary = run_closed_loop(cfg, progress=False)
     assert summary["episodes"] == 4 and {c["reconstructor"] for c in summary["cells"]} == {spec, "idw"}
     rows = {r["reconstructor"]: r for r in EpisodeStore(Path(cfg.out_dir) / "episodes.jsonl").rows()}
-    assert set(rows[spec]["weights_sha256"]) == {"reconstructor"} and rows["idw"]["weights_sha256"] == {}
+    code = {"reconstructor_code", "planner_code"}
+    assert set(rows[spec]["provenance"]) == {"reconstructor"} | code and set(rows["idw"]["provenance"]) == code
     assert run_closed_loop(cfg, progress=False)["episodes"] == 4 and _lines(cfg) == 4  # the same weights resume
     before = {c["reconstructor"]: c["rmse_avg"] for c in summary["cells"]}
     _tiny_unet(tmp_path, epochs=2)  # other weights at the same path (it resumes to epoch 2)
@@ -211,37 +212,50 @@ def test_retrained_weights_fly_again_only_the_episodes_that_loaded_them(tmp_path
     assert again["episodes"] == 4 and _lines(cfg) == 6  # the UNet's two episodes flown again, not IDW's
     after = {c["reconstructor"]: c["rmse_avg"] for c in again["cells"]}
     assert after["idw"] == before["idw"]
-    flown = [r["weights_sha256"] for r in EpisodeStore(Path(cfg.out_dir) / "episodes.jsonl").rows()]
-    assert flown[-1] != rows[spec]["weights_sha256"] and flown[-1]["reconstructor"] == flown[-2]["reconstructor"]
+    flown = [r["provenance"] for r in EpisodeStore(Path(cfg.out_dir) / "episodes.jsonl").rows()]
+    assert flown[-1] != rows[spec]["provenance"] and flown[-1]["reconstructor"] == flown[-2]["reconstructor"]
     with pytest.raises(FileNotFoundError, match="no weights at"):
         run_closed_loop(replace(cfg, reconstructors=(f"bayes_unet@{tmp_path / 'none.pt'}",)), progress=False)
 
 
-def test_a_store_made_before_rows_carried_weights_keeps_what_its_stamp_still_vouches_for(tmp_path):
-    import hashlib
-
-    from uram_sim.bench.closed_loop import legacy_agents_digest
-
-    spec = _tiny_unet(tmp_path)
-    agent = tmp_path / "agent"
-    cfg = _bench(tmp_path, reconstructors=("idw", spec), planners=("greedy",), budgets_km=(0.1,))
+def test_changed_code_flies_again_only_the_episodes_it_ran(tmp_path):
+    cfg = _bench(tmp_path, reconstructors=("idw", "gp_dkl"), planners=("greedy",), budgets_km=(0.1,))
     run_closed_loop(cfg, progress=False)
-    out = Path(cfg.out_dir)
-    store, config = out / "episodes.jsonl", out / "config.json"
-    spec_sha256 = hashlib.sha256((agent / "model.pt").read_bytes()).hexdigest()
+    store = Path(cfg.out_dir) / "episodes.jsonl"
+    rows = EpisodeStore(store).rows()
+    # as if GP-DKL's code had changed since its episodes were flown, and as a row from before
+    # rows carried their provenance
+    for r in rows:
+        if r["reconstructor"] == "gp_dkl":
+            r["provenance"]["reconstructor_code"] = "0" * 64
+    del rows[0]["provenance"]
+    store.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    redone = {rows[0]["key"]} | {r["key"] for r in rows if r["reconstructor"] == "gp_dkl"}
+    assert run_closed_loop(cfg, progress=False)["episodes"] == 4 and _lines(cfg) == 4 + len(redone)
+    assert {r["key"] for r in EpisodeStore(store).rows()[4:]} == redone
 
-    def make_legacy(agents_sha256):  # rows without weights; agents/ as a whole and the spec's file in the stamp
-        rows = [{k: v for k, v in r.items() if k != "weights_sha256"} for r in EpisodeStore(store).rows()[:4]]
-        store.write_text("".join(json.dumps(r) + "\n" for r in rows))
-        doc = json.loads(config.read_text())
-        doc["stamp"] |= {"agents_sha256": agents_sha256, "spec_weights_sha256": {spec: spec_sha256}}
-        config.write_text(json.dumps(doc))
 
-    make_legacy(legacy_agents_digest())
-    assert run_closed_loop(cfg, progress=False)["episodes"] == 4 and _lines(cfg) == 4  # all adopted
-    assert "agents_sha256" in json.loads(config.read_text())["stamp"]  # still judged by it next time
-    make_legacy("0" * 64)  # the agents changed since: only the UNet's episodes are flown again
-    assert run_closed_loop(cfg, progress=False)["episodes"] == 4 and _lines(cfg) == 6
+def test_a_parts_code_digest_covers_what_it_imports_and_not_the_other_parts(tmp_path, monkeypatch):
+    from uram_sim.recon.registry import RECONSTRUCTORS
+    from uram_sim.registry import source_digest
+
+    package = tmp_path / "mypkg"
+    package.mkdir()
+    (package / "__init__.py").write_text("")
+    (package / "helper.py").write_text("SCALE = 2\n")
+    (package / "part.py").write_text("def make():\n    from mypkg.helper import SCALE\n    return SCALE\n")
+    (package / "other.py").write_text("X = 1\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    first = source_digest("mypkg.part")
+    (package / "other.py").write_text("X = 2\n")
+    assert source_digest("mypkg.part") == first  # a module it does not import
+    (package / "helper.py").write_text("SCALE = 3\n")
+    assert source_digest("mypkg.part") != first  # imported inside a function, still its code
+    # GP-DKL's code covers the exact GP it conditions with and the GP module it borrows from;
+    # the UNet's covers neither, though the registry's loader imports every built-in part
+    dkl, unet = RECONSTRUCTORS.code_modules("gp_dkl"), RECONSTRUCTORS.code_modules("bayes_unet")
+    assert {"uram_sim.recon.exact_gp", "uram_sim.recon.baselines", "uram_sim.recon.gp_dkl"} <= set(dkl)
+    assert "uram_sim.recon.unet" in unet and not {"uram_sim.recon.gp_dkl", "uram_sim.recon.baselines"} & set(unet)
 
 
 def test_registries_name_the_weights_a_part_loads(tmp_path):

@@ -3,6 +3,9 @@ parts by name and a user adds their own with one decorator."""
 
 from __future__ import annotations
 
+import ast
+import hashlib
+import importlib.util
 import inspect
 from collections.abc import Callable
 from pathlib import Path
@@ -64,6 +67,26 @@ class Registry:
         value = kwargs.get(arg, inspect.signature(self._factories[name]).parameters[arg].default)
         return None if value in (None, inspect.Parameter.empty) else Path(value)
 
+    def code_digest(self, name: str) -> str:
+        """SHA-256 over the source of the part ``name``: the module that defines its factory and
+        every module of the same top-level package it imports, at module level or inside a
+        function, transitively (:func:`source_digest`). The registry's own loader of the
+        built-in parts is not followed, so one part's digest does not cover the others'.
+
+        Raises:
+            KeyError: no such name.
+        """
+        self._check(name)
+        return source_digest(self._factories[name].__module__, skip=self._loader())
+
+    def code_modules(self, name: str) -> list[str]:
+        """The modules :meth:`code_digest` covers for the part ``name``."""
+        self._check(name)
+        return sorted(source_modules(self._factories[name].__module__, skip=self._loader()))
+
+    def _loader(self) -> tuple[str, str]:
+        return self._load_builtins.__module__, self._load_builtins.__name__
+
     def available(self) -> list[str]:
         """The registered names."""
         self._load_builtins()
@@ -82,3 +105,67 @@ class Registry:
         self._load_builtins()
         if name not in self._factories:
             raise KeyError(f"no {self.kind} named {name!r}; registered: {', '.join(sorted(self._factories))}")
+
+
+def source_digest(module: str, skip: tuple[str, str] | None = None) -> str:
+    """SHA-256 over the source files of :func:`source_modules`. Read anew on every call: a
+    file edited during a session digests as edited."""
+    h = hashlib.sha256()
+    for name, path in sorted(source_modules(module, skip).items()):
+        h.update(name.encode() + b"\0" + path.read_bytes() + b"\0")
+    return h.hexdigest()
+
+
+def source_modules(module: str, skip: tuple[str, str] | None = None) -> dict[str, Path]:
+    """Source file by module name: ``module``, its parent packages and every module of its
+    top-level package that they import, transitively. Imports are read from the source, so
+    those made inside functions count too; ``skip`` is ``(module, function)``, a function whose
+    imports are not followed. A module without a source file (``__main__`` of an interactive
+    session) has none."""
+    root = module.split(".")[0]
+    found: dict[str, Path] = {}
+    pending = [module]
+    while pending:
+        name = pending.pop()
+        if name in found:
+            continue
+        origin = _source_file(name)
+        if origin is None:
+            continue
+        found[name] = origin
+        parts = name.split(".")
+        pending += [".".join(parts[:k]) for k in range(1, len(parts))]  # importing it runs its packages
+        package = name if origin.name == "__init__.py" else ".".join(parts[:-1])
+        skipped = skip[1] if skip and skip[0] == name else None
+        pending += [m for m in _imports(origin.read_bytes(), package, skipped) if m.split(".")[0] == root]
+    return found
+
+
+def _source_file(module: str) -> Path | None:
+    try:
+        spec = importlib.util.find_spec(module)
+    except (ImportError, AttributeError, ValueError):  # a name imported from a module, not a module
+        return None
+    origin = getattr(spec, "origin", None)
+    return Path(origin) if origin and origin.endswith(".py") else None
+
+
+def _imports(source: bytes, package: str, skip_function: str | None) -> list[str]:
+    """Modules (and ``module.name`` candidates of ``from module import name``) a source imports."""
+    tree = ast.parse(source)
+    skipped = {
+        id(n) for f in ast.walk(tree) if isinstance(f, ast.FunctionDef) and f.name == skip_function for n in ast.walk(f)
+    }
+    found = []
+    for node in ast.walk(tree):
+        if id(node) in skipped:
+            continue
+        if isinstance(node, ast.Import):
+            found += [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                anchor = package.split(".")[: len(package.split(".")) - node.level + 1]
+                base = ".".join([*anchor, *([base] if base else [])])
+            found += [base] + [f"{base}.{a.name}" for a in node.names]
+    return found

@@ -4,10 +4,11 @@ Every (planner, reconstructor, budget) cell flies the same fixed episodes of the
 manifest (evaluation scenes × transmitters, each with its start pose and seed), each one
 in MuJoCo by default. One row per episode goes to ``episodes.jsonl`` as soon as the episode
 ends, so an interrupted run continues where it stopped (a torn last line is ignored). Each
-row keeps the SHA-256 of the trained weights its episode loaded (:func:`task_weights`), so a
-rerun after an agent is retrained flies again only that agent's episodes; a store refuses
-outright to mix episodes flown with other environment, scene or planner settings. The
-reports are rewritten from that store at the end:
+row keeps the SHA-256 of the trained weights its episode loaded and of the source code of its
+reconstructor and planner (:func:`task_provenance`), so a rerun after an agent is retrained
+or its code changes flies again only that agent's episodes; a store refuses outright to mix
+episodes flown with other environment, scene or planner settings. The reports are rewritten
+from that store at the end:
 
 - ``episodes.csv``: one row per episode;
 - ``cells.csv`` and ``summary.json``: per cell, best / average / worst RMSE (normalised and
@@ -45,10 +46,9 @@ from uram_sim.parallel import run_tasks
 from uram_sim.planning.planners import PLANNERS, make_planner
 from uram_sim.radio.dataset import dataset_dir, load_manifest
 from uram_sim.radio.field import CLIP_DB
-from uram_sim.recon.registry import parse_spec, reconstructor_weights_file
+from uram_sim.recon.registry import RECONSTRUCTORS, parse_spec, reconstructor_weights_file
 from uram_sim.recon.unet import native_bf16
 
-AGENTS_DIR = Path(__file__).resolve().parents[2] / "agents"
 EPISODE_RNG_VERSION = 2  # see the store stamp in :func:`run_closed_loop`
 
 DISPLAY = {
@@ -228,10 +228,12 @@ def run_task(
     return {"key": task.key} | result.row() | {"planner": task.planner}  # the name the table is keyed by
 
 
-def task_weights(task: Task, env: RadioMappingConfig, planner_kwargs: dict[str, Any]) -> dict[str, str]:
-    """SHA-256 of the trained weights an episode of ``task`` loads, by role (``reconstructor``,
-    ``planner``; a part without weights has no entry). Each row of the store keeps these, so a
-    retrained agent invalidates only the episodes it took part in.
+def task_provenance(task: Task, env: RadioMappingConfig, planner_kwargs: dict[str, Any]) -> dict[str, str]:
+    """What an episode of ``task`` ran: by role, the SHA-256 of the trained weights it loads
+    (``reconstructor``, ``planner``; a part without weights has no entry) and of the source
+    code of its parts (``reconstructor_code``, ``planner_code``: :meth:`Registry.code_digest
+    <uram_sim.registry.Registry.code_digest>`). Each row of the store keeps these, so a
+    retrained agent, or a change to an agent's code, invalidates only the episodes it took part in.
 
     Raises:
         FileNotFoundError: a weights file is missing; the message names the part.
@@ -248,6 +250,8 @@ def task_weights(task: Task, env: RadioMappingConfig, planner_kwargs: dict[str, 
             part = task.reconstructor if role == "reconstructor" else task.planner
             raise FileNotFoundError(f"{part!r}: no weights at {path}; train them or fix the path")
         digests[role] = _file_sha256(path)
+    digests["reconstructor_code"] = RECONSTRUCTORS.code_digest(parse_spec(task.reconstructor)[0])
+    digests["planner_code"] = PLANNERS.code_digest(task.planner)
     return digests
 
 
@@ -262,29 +266,14 @@ def _cached_sha256(path: Path, mtime_ns: int, size: int) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
-def legacy_agents_digest(root: Path = AGENTS_DIR) -> str:
-    """SHA-256 over every shipped agent's weights (``agents/*/model.*``): what stores made
-    before :func:`task_weights` stamped as a whole. Their rows are adopted when it still matches."""
-    h = hashlib.sha256()
-    for path in sorted(root.glob("*/model.*")):
-        h.update(path.relative_to(root).as_posix().encode())
-        h.update(path.read_bytes())
-    return h.hexdigest()
-
-
-# stamp entries of stores made before each row carried its weights (see :func:`_store_rows`)
-_LEGACY_STAMP_KEYS = ("agents_sha256", "spec_weights_sha256")
-
-
-def _check_stamp(out: Path, stamp: dict[str, Any], has_rows: bool) -> dict[str, Any] | None:
-    """Refuse to add to a store whose episodes were flown with other settings; returns the
-    store's previous stamp (``None`` for a new store)."""
+def _check_stamp(out: Path, stamp: dict[str, Any], has_rows: bool) -> None:
+    """Refuse to add to a store whose episodes were flown with other settings."""
     path = out / "config.json"
     if not has_rows or not path.is_file():
-        return None
+        return
     previous = json.loads(path.read_text(encoding="utf-8")).get("stamp")
     if previous is None:
-        return None
+        return
     now = json.loads(json.dumps(stamp, default=str))  # the types the file holds
     changed = sorted(k for k in now if previous.get(k) != now[k])
     if changed:
@@ -292,37 +281,21 @@ def _check_stamp(out: Path, stamp: dict[str, Any], has_rows: bool) -> dict[str, 
             f"{out}/ holds episodes flown with other {' and '.join(changed)} than this run's; "
             "give this run another --out-dir, or delete that folder to fly everything again"
         )
-    return previous
 
 
 def _store_rows(
-    rows: list[dict[str, Any]], weights: dict[str, dict[str, str]], previous: dict[str, Any] | None
+    rows: list[dict[str, Any]], provenance: dict[str, dict[str, str]]
 ) -> tuple[dict[str, dict[str, Any]], int]:
     """The store's rows still valid for this run's tasks, by key (the last one flown wins),
-    and how many were flown with other weights than the tasks load now.
-
-    A row made before rows carried their weights is taken as flown with the weights its
-    store's stamp digested as a whole: valid when that digest still matches, or when its
-    task loads no weights at all.
-    """
-    legacy_current = False
-    if previous is not None and "agents_sha256" in previous:
-        specs = previous.get("spec_weights_sha256", {})
-        legacy_current = previous["agents_sha256"] == legacy_agents_digest() and all(
-            Path(path).is_file() and _file_sha256(Path(path)) == specs[spec]
-            for spec in specs
-            if (path := parse_spec(spec)[1])
-        )
+    and how many were flown with other weights or code than the tasks run now. A row from
+    before rows carried their provenance (session 14) counts as flown with other code."""
     valid: dict[str, dict[str, Any]] = {}
     stale = set()
     for row in rows:
         key = row["key"]
-        if key not in weights:
+        if key not in provenance:
             continue
-        flown = row.get("weights_sha256")
-        if flown is None:
-            flown = weights[key] if legacy_current else {}
-        if flown == weights[key]:
+        if row.get("provenance") == provenance[key]:
             valid[key] = row
             stale.discard(key)
         elif key not in valid:
@@ -333,9 +306,9 @@ def _store_rows(
 def run_closed_loop(cfg: ClosedLoopConfig, progress: bool = True) -> dict[str, Any]:
     """Fly every pending episode, then rewrite the reports; returns the summary.
 
-    An episode is pending when the store has no row for it flown with the weights it loads
-    now (:func:`task_weights`): after one agent is retrained, a rerun in the same folder flies
-    again only the episodes that agent took part in.
+    An episode is pending when the store has no row for it flown with the weights and code it
+    runs now (:func:`task_provenance`): after one agent is retrained or its code changes, a
+    rerun in the same folder flies again only the episodes that agent took part in.
     """
     out = Path(cfg.out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -343,7 +316,7 @@ def run_closed_loop(cfg: ClosedLoopConfig, progress: bool = True) -> dict[str, A
     store.repair()
     tasks = plan_tasks(cfg)
     env = replace(cfg.env, dataset=cfg.dataset)
-    weights = {t.key: task_weights(t, env, cfg.planner_kwargs.get(t.planner, {})) for t in tasks}
+    provenance = {t.key: task_provenance(t, env, cfg.planner_kwargs.get(t.planner, {})) for t in tasks}
     stamp = {
         "env": asdict(env),
         "scene": asdict(scene_config(env.camera)),
@@ -356,21 +329,18 @@ def run_closed_loop(cfg: ClosedLoopConfig, progress: bool = True) -> dict[str, A
         "episode_rng_version": EPISODE_RNG_VERSION,
     }
     stored = store.rows()
-    previous = _check_stamp(out, stamp, has_rows=bool(stored))
-    valid, stale = _store_rows(stored, weights, previous)
+    _check_stamp(out, stamp, has_rows=bool(stored))
+    valid, stale = _store_rows(stored, provenance)
     pending = [t for t in tasks if t.key not in valid]
     if stale and progress:
-        print(f"closed loop: {stale} episodes in {out}/ were flown with other weights; flying them again")
-    # a store made before rows carried their weights keeps its old stamp's entries, so that
-    # its rows are still judged by them (see _store_rows)
-    legacy = {k: previous[k] for k in _LEGACY_STAMP_KEYS if previous and k in previous}
-    doc = asdict(cfg) | {"env": asdict(env), "stamp": stamp | legacy}
+        print(f"closed loop: {stale} episodes in {out}/ were flown with other weights or code; flying them again")
+    doc = asdict(cfg) | {"env": asdict(env), "stamp": stamp}
     atomic_write_text(out / "config.json", json.dumps(doc, indent=1, default=str) + "\n")
     bar = tqdm(total=len(tasks), initial=len(tasks) - len(pending), desc="closed loop", disable=not progress)
     t0 = time.perf_counter()
     work = [(env, t, cfg.threads, cfg.planner_kwargs.get(t.planner, {})) for t in pending]
     for row in run_tasks(run_task, work, executor=cfg.executor, workers=cfg.workers):
-        row["weights_sha256"] = weights[row["key"]]
+        row["provenance"] = provenance[row["key"]]
         store.append(row)
         valid[row["key"]] = row
         bar.update(1)
