@@ -22,12 +22,11 @@ closed-loop reports' "Σ reduction" is one minus the ratio at the episode's end,
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
 import numpy as np
 
 from uram_sim.bench.recon_offline import OfflineBenchConfig, belief_metrics, benchmark_fields
-from uram_sim.fileio import atomic_write_csv, atomic_write_text
+from uram_sim.fileio import write_table_report
 from uram_sim.radio.scanner import ScannerConfig
 from uram_sim.recon.belief import Observation
 from uram_sim.recon.masks import flight_legs, scanner_readings
@@ -101,11 +100,7 @@ def main() -> None:
                 f"| {spec} | {n} | {np.median(ratios):.2f} | {np.mean(ratios):.2f} | {rose} | {rmse:.4f} "
                 f"| {np.mean(coverage):.0%} ({min(coverage):.0%}) |"
             )
-    out = Path(args.out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    atomic_write_csv(out / "rows.csv", rows)
-    atomic_write_text(out / "summary.md", "\n".join(lines) + "\n")
-    print("\n".join(lines))
+    write_table_report(args.out_dir, "rows.csv", rows, lines)
 
 
 if __name__ == "__main__":

@@ -262,6 +262,52 @@ def test_baselines_beat_the_prior_and_know_where_they_are_unsure(name, fixture_m
     assert np.mean(errs) < np.mean(prior_errs)
 
 
+@pytest.mark.parametrize("hyperprior", ["default", None])
+def test_gp_belief_is_the_exact_posterior_of_its_fit(hyperprior, fixture_maps):
+    """The GP's marginal-variance shortcut gives gpytorch's own predictive, with or without priors."""
+    from uram_sim.recon.baselines import GP_INPUT_SCALE_M, GPHyperprior, GPReconstructor, cell_points, fit_gp
+
+    prior = GPHyperprior() if hyperprior else None
+    obs = _observation(fixture_maps.target[0], fixture_maps.valid[0], 0.04)
+    belief = GPReconstructor(hyperprior=prior, fit_steps=20).reconstruct(obs)
+    pts, values, _ = obs.samples()
+    model = fit_gp(pts, values, prior, 20, 0.1)
+    with torch.no_grad():
+        post = model(torch.as_tensor(cell_points(obs) / GP_INPUT_SCALE_M, dtype=torch.float64))
+    assert np.allclose(belief.mean.ravel(), post.mean.numpy(), atol=1e-5)
+    assert np.allclose(belief.epistemic_var.ravel(), post.variance.numpy(), atol=1e-6)
+    assert np.allclose(belief.aleatoric_var, float(model.likelihood.noise.detach()))
+
+
+def test_gp_hyperprior_keeps_a_flights_first_samples_from_making_it_sure(fixture_maps):
+    """Three alike samples a cell apart: by likelihood alone the signal variance collapses and the
+    GP is sure of the whole map; under the hyperprior it stays unsure away from them."""
+    from uram_sim.recon.baselines import GPHyperprior, GPReconstructor
+
+    target = fixture_maps.target[0]
+    mask = np.zeros(target.shape, bool)
+    mask[0, 12, 10:13] = True
+    obs = Observation(
+        GRID,
+        np.where(mask, 0.4, 0).astype(np.float32),
+        mask.astype(np.int32),
+        np.zeros(GRID.shape, np.float32),
+        np.zeros(GRID.shape, bool),
+    )
+    prior = GPHyperprior()
+    far = np.zeros(target.shape, bool)
+    far[1, :3, :3] = True  # 20 m up and 100 m away
+    with_prior = GPReconstructor().reconstruct(obs)
+    alone = GPReconstructor(hyperprior=None).reconstruct(obs)
+    assert with_prior.epistemic_var[far].min() > 0.3 * (prior.outputscale + prior.mean_level_var)
+    assert alone.epistemic_var[far].max() < 0.1 * with_prior.epistemic_var[far].min()
+    # one sample conditions it too (by likelihood alone it needs two)
+    one = mask & (np.arange(25)[None, None, :] == 10)
+    single = replace(obs, radio_count=one.astype(np.int32), radio=np.where(one, 0.4, 0).astype(np.float32))
+    b = GPReconstructor().reconstruct(single)
+    assert b.epistemic_var[one][0] < 0.1 * b.epistemic_var[far].min() and abs(b.mean[one][0] - 0.4) < 0.02
+
+
 def test_unet_shapes_mc_dropout_and_learning():
     torch.manual_seed(0)
     net = BayesianUNet(UNetConfig(layers=2, width=8))
@@ -507,6 +553,14 @@ def test_gp_dkl_pretrains_and_conditions_on_samples(tmp_path, fixture_maps):
     assert (unknown >= known - 1e-9).all() and (unknown > known).any()
     assert (unknown <= kernel.log_outputscale.exp() + level_var + 1e-9).all()
     assert np.allclose(mean.numpy().reshape(target.shape), belief.mean, atol=1e-5)
+    # one sample conditions it, and none leaves it at its own prior (the kernel's signal and the level's)
+    one = np.zeros(target.shape, bool)
+    one[tuple(np.argwhere(obs.radio_observed)[0])] = True
+    single = rec.reconstruct(replace(obs, radio_count=one.astype(np.int32)))
+    assert single.epistemic_var[one][0] < 0.5 * single.epistemic_var[valid & ~one].mean()
+    none = rec.reconstruct(replace(obs, radio_count=np.zeros_like(obs.radio_count)))
+    assert np.allclose(none.mean, level)
+    assert np.allclose(none.epistemic_var, float(kernel.log_outputscale.exp().detach()) + level_var, rtol=1e-5)
     # the per-episode refit, still an option, raises the samples' marginal likelihood above
     # the pretrained kernel's
     refitting = make_reconstructor("gp_dkl", model_path=path, fit_steps=40)

@@ -84,3 +84,17 @@ def atomic_write_csv(path: str | os.PathLike[str], rows: Sequence[Mapping[str, A
         writer = csv.DictWriter(f, fieldnames=keys)
         writer.writeheader()
         writer.writerows(rows)
+
+
+def write_table_report(
+    out_dir: str | os.PathLike[str], rows_file: str, rows: Sequence[Mapping[str, Any]], summary_lines: Sequence[str]
+) -> None:
+    """A diagnostic's outputs: ``rows`` as CSV at ``out_dir/rows_file`` and the lines of its
+    Markdown summary at ``out_dir/summary.md`` (the folder made if needed), each atomically;
+    the summary is printed too."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_csv(out / rows_file, rows)
+    text = "\n".join(summary_lines)
+    atomic_write_text(out / "summary.md", text + "\n")
+    print(text)

@@ -25,7 +25,9 @@ import numpy as np
 import torch
 from torch import nn
 
+from uram_sim.recon.baselines import prior_belief
 from uram_sim.recon.belief import HEIGHT_SCALE_M, Belief, Observation
+from uram_sim.recon.exact_gp import condition
 from uram_sim.recon.registry import register_reconstructor
 from uram_sim.recon.storage import save_torch
 
@@ -138,13 +140,10 @@ def gp_posterior(
     constant mean ``mean`` known to within a Gaussian of variance ``mean_var`` (integrated
     out: a constant ``mean_var`` added to the kernel; 0: known exactly)."""
     k_tt = kernel(train_x, train_x) + mean_var + kernel.noise * torch.eye(len(train_x), dtype=train_x.dtype)
-    chol = torch.linalg.cholesky(k_tt)
-    k_ts = kernel(train_x, test_x) + mean_var
-    alpha = torch.cholesky_solve((train_y - mean)[:, None], chol)
-    v = torch.linalg.solve_triangular(chol, k_ts, upper=False)
-    post_mean = mean + (k_ts.T @ alpha)[:, 0]
-    post_var = (kernel.log_outputscale.exp() + mean_var - (v * v).sum(0)).clamp_min(1e-8)
-    return post_mean, post_var
+    shift, post_var = condition(
+        k_tt, kernel(train_x, test_x) + mean_var, kernel.log_outputscale.exp() + mean_var, train_y - mean
+    )
+    return mean + shift, post_var
 
 
 def gp_log_marginal(kernel: DeepKernel, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
@@ -198,9 +197,11 @@ class GPDKLReconstructor:
     integrated out under the training maps' prior (:class:`GPDKL`'s ``mean_prior``). Until
     session 13 the kernel's length scales, signal and noise were refitted to each episode's
     samples by marginal likelihood, with the samples' mean as the constant mean, as the
-    plain GP fits its own. Along a flight that made it far too sure: its first samples are a
+    plain GP fitted its own. Along a flight that made it far too sure: its first samples are a
     metre apart and alike, the fit drove the signal variance down, and from three samples
     the 90 % interval covered 56 % of the cells (86–88 % now, and the RMSE is lower).
+    A single sample conditions it (since session 14), and with none it answers with its own
+    prior (the level's mean; the kernel's signal variance plus the level's), not a uniform one.
 
     Args:
         model_path: A ``model.pt`` written by :func:`save_gp_dkl`.
@@ -259,10 +260,12 @@ class GPDKLReconstructor:
         phi = self.model.features(observation.height_m, observation.height_observed)
         shape = observation.radio.shape
         layer, row, col = np.nonzero(observation.radio_observed)
-        if len(layer) < 2:
-            return Belief(
-                np.full(shape, 0.5, np.float32), np.full(shape, 1 / 12, np.float32), np.zeros(shape, np.float32)
-            )
+        if self.fit_steps > 0 and len(layer) < 2:
+            return prior_belief(observation)  # a likelihood refit needs two samples
+        if len(layer) == 0:
+            level, level_var = self.model.mean_prior
+            signal, noise = float(self._kernel.log_outputscale.exp()), float(self._kernel.noise)
+            return prior_belief(observation, level, signal + level_var, noise)
         if len(layer) > self.max_points:
             keep = np.random.default_rng(0).choice(len(layer), self.max_points, replace=False)
             layer, row, col = layer[keep], row[keep], col[keep]
