@@ -29,21 +29,11 @@ from uram_sim.bench.recon_offline import OfflineBenchConfig, belief_metrics, ben
 from uram_sim.fileio import write_table_report
 from uram_sim.radio.scanner import ScannerConfig
 from uram_sim.recon.belief import Observation
-from uram_sim.recon.masks import flight_legs, scanner_readings
+from uram_sim.recon.masks import flight_prefix_masks, scanner_readings
 from uram_sim.recon.registry import make_reconstructor
 from uram_sim.recon.train import load_maps
 
 COUNTS = (1, 3, 10, 30, 100, 300)
-
-
-def flight_cells(valid: np.ndarray, grid, rng: np.random.Generator, cells: int) -> list[tuple[int, int, int]]:
-    """The first ``cells`` distinct valid cells a random flight (the benchmark's) visits, in order."""
-    order: dict[tuple[int, int, int], None] = {}
-    for leg in flight_legs(valid, grid, rng):
-        order.update(dict.fromkeys(map(tuple, leg.tolist())))
-        if len(order) >= cells:
-            break
-    return list(order)[:cells]
 
 
 def main() -> None:
@@ -62,10 +52,7 @@ def main() -> None:
     for done, i in enumerate(benchmark_fields(len(maps.target), args.fields), start=1):
         truth, valid = maps.target[i], maps.valid[i]
         readings = scanner_readings(truth, OfflineBenchConfig().noise_db, rng, ScannerConfig().sensitivity_dbm)
-        order = flight_cells(valid, grid, rng, max(COUNTS))
-        for n in COUNTS:
-            mask = np.zeros(valid.shape, bool)
-            mask[tuple(np.array(order[:n]).T)] = True
+        for n, mask in zip(COUNTS, flight_prefix_masks(valid, grid, rng, COUNTS), strict=True):
             obs = Observation(
                 grid,
                 np.where(mask, readings, 0).astype(np.float32),

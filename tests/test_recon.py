@@ -709,3 +709,25 @@ def test_spectrum_surveying_trains_and_reconstructs(tmp_path, fixture_maps, loss
         _observation(fixture_maps.target[0], fixture_maps.valid[0], 0.05)
     )
     assert belief.mean.shape == (2, 25, 25) and (belief.uncertainty > 0).all()
+
+
+def test_predict_shares_the_stem_and_drops_out_in_place_as_plain_passes_would():
+    """The S passes of ``predict`` (the stem's convolutions run once, dropout in place) give what
+    the same passes as one plain batch give (dropout by ``torch.where``) under the same masks."""
+    torch.manual_seed(0)
+    net = BayesianUNet(UNetConfig(layers=2, width=8))
+    x = torch.rand(6, 25, 25)
+    x[2:4] = (torch.rand(2, 25, 25) < 0.05).float()
+    mean, epistemic, aleatoric = net.predict(x, samples=5, generator=torch.Generator().manual_seed(3))
+    net.eval()
+    net.set_mc(True, torch.Generator().manual_seed(3))
+    with torch.enable_grad():
+        inputs = net._with_fill(x[None])
+        passes_mean, passes_logvar = net._body(
+            inputs.expand(5, -1, -1, -1).contiguous(memory_format=torch.channels_last)
+        )
+    net.set_mc(False)
+    reference = passes_mean.detach()
+    assert torch.allclose(mean, reference.mean(0), atol=1e-5)
+    assert torch.allclose(epistemic, reference.var(0, unbiased=False), atol=1e-6) and (epistemic > 0).any()
+    assert torch.allclose(aleatoric, passes_logvar.detach().exp().mean(0), rtol=1e-4)

@@ -72,6 +72,26 @@ def flight_legs(
         yield cells[valid[cells[:, 0], cells[:, 1], cells[:, 2]]]
 
 
+def flight_prefix_masks(
+    valid: np.ndarray, grid: GridSpec, rng: np.random.Generator, counts: tuple[int, ...]
+) -> list[np.ndarray]:
+    """Masks of one random flight's (:func:`flight_legs`) first ``n`` distinct valid cells, for
+    each ``n`` in ``counts``: what a closed-loop episode has observed after its first metres."""
+    order: dict[tuple[int, int, int], None] = {}
+    for leg in flight_legs(valid, grid, rng):
+        order.update(dict.fromkeys(map(tuple, leg.tolist())))
+        if len(order) >= max(counts):
+            break
+    visited = list(order)
+    masks = []
+    for n in counts:
+        mask = np.zeros(valid.shape, bool)
+        if n:
+            mask[tuple(np.array(visited[:n]).T)] = True
+        masks.append(mask)
+    return masks
+
+
 def trajectory_radio_mask(
     valid: np.ndarray,
     grid: GridSpec,

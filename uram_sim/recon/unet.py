@@ -140,8 +140,13 @@ def _dropout(x: torch.Tensor, p: float, generator: torch.Generator | None = None
     bits = torch.empty((n + 3) // 4, dtype=torch.int64, device=x.device)
     # the full 64-bit range: a bare ``random_()`` stops at 2^63 - 1, whose top 16 bits are never negative
     bits = bits.random_(-(2**63), None, generator=generator).view(torch.int16)[:n]
-    keep = torch.as_strided(bits, x.shape, x.stride()) >= round(p * 65536) - 32768
-    return torch.where(keep, x * (1.0 / (1.0 - p)), 0.0)
+    threshold = round(p * 65536) - 32768
+    if torch.is_grad_enabled():
+        keep = torch.as_strided(bits, x.shape, x.stride()) >= threshold
+        return torch.where(keep, x * (1.0 / (1.0 - p)), 0.0)
+    # at inference the same masks, applied in place: no temporaries (half the time)
+    drop = torch.as_strided(bits, x.shape, x.stride()) < threshold
+    return x.masked_fill_(drop, 0.0).mul_(1.0 / (1.0 - p))
 
 
 class MCDropout(nn.Module):
@@ -223,15 +228,25 @@ class BayesianUNet(nn.Module):
             maps.append(free_space_maps(tx, height, tuple(radio.shape), cfg))
         return FreeSpaceMaps(*(torch.stack(group).to(x.dtype) for group in zip(*maps, strict=True)))
 
-    def _body(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        h = self.features(x)
+    def _body(self, x: torch.Tensor, passes: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        h = self.features(x, passes)
         mean = torch.sigmoid(self.mean_head(h))  # the normalised unit lives in [0, 1]
         logvar = self.logvar_head(h).clamp(*LOGVAR_RANGE)
         return mean, logvar
 
-    def features(self, x: torch.Tensor) -> torch.Tensor:
-        """The last decoder stage's output ``(B, width, H, W)`` for the full input (fills included)."""
-        skips = [self.stem(x)]
+    def features(self, x: torch.Tensor, passes: int | None = None) -> torch.Tensor:
+        """The last decoder stage's output ``(B, width, H, W)`` for the full input (fills included).
+
+        With ``passes``, ``x`` is one input ``(1, C, H, W)`` and the output has ``passes``
+        stochastic passes over it: the stem's convolutions, which every pass would compute
+        alike (its dropout comes after them), run once, and the passes part at its dropout.
+        """
+        if passes is None:
+            skips = [self.stem(x)]
+        else:
+            *convs, dropout = self.stem
+            shared = nn.Sequential(*convs)(x)
+            skips = [dropout(shared.expand(passes, *shared.shape[1:]).contiguous(memory_format=torch.channels_last))]
         for stage in self.down:
             skips.append(stage(F.max_pool2d(skips[-1], 2, ceil_mode=True)))
         h = skips.pop()
@@ -265,11 +280,11 @@ class BayesianUNet(nn.Module):
         self.eval()
         self.set_mc(True, generator)
         try:
-            # the fills are deterministic: computed once, then the S passes share them
-            inputs = self._with_fill(x.unsqueeze(0))
-            batch = inputs.expand(samples, *inputs.shape[1:]).contiguous(memory_format=torch.channels_last)
+            # the fills and the stem's convolutions are deterministic: computed once, then the
+            # S passes share them
+            inputs = self._with_fill(x.unsqueeze(0)).contiguous(memory_format=torch.channels_last)
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-                mean, logvar = self._body(batch)
+                mean, logvar = self._body(inputs, passes=samples)
             mean, logvar = (t.float().contiguous() for t in (mean, logvar))
         finally:
             self.set_mc(False)
