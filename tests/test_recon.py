@@ -712,22 +712,36 @@ def test_spectrum_surveying_trains_and_reconstructs(tmp_path, fixture_maps, loss
 
 
 def test_predict_shares_the_stem_and_drops_out_in_place_as_plain_passes_would():
-    """The S passes of ``predict`` (the stem's convolutions run once, dropout in place) give what
-    the same passes as one plain batch give (dropout by ``torch.where``) under the same masks."""
+    """The S passes of ``predict`` (in groups, each with its generator seeded from the caller's;
+    the stem's convolutions run once; dropout in place) give what the same groups of passes as
+    plain batches give (dropout by ``torch.where``) under the same masks, on one thread or two."""
+    from uram_sim.recon.unet import PASS_GROUPS
+
     torch.manual_seed(0)
     net = BayesianUNet(UNetConfig(layers=2, width=8))
     x = torch.rand(6, 25, 25)
     x[2:4] = (torch.rand(2, 25, 25) < 0.05).float()
-    mean, epistemic, aleatoric = net.predict(x, samples=5, generator=torch.Generator().manual_seed(3))
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        mean, epistemic, aleatoric = net.predict(x, samples=5, generator=torch.Generator().manual_seed(3))
+        torch.set_num_threads(1)
+        alone = net.predict(x, samples=5, generator=torch.Generator().manual_seed(3))
+    finally:
+        torch.set_num_threads(threads)
+    assert all(torch.allclose(a, b, atol=1e-6) for a, b in zip((mean, epistemic, aleatoric), alone, strict=True))
+    seeds = torch.randint(0, 2**62, (PASS_GROUPS,), generator=torch.Generator().manual_seed(3)).tolist()
     net.eval()
-    net.set_mc(True, torch.Generator().manual_seed(3))
+    means, logvars = [], []
     with torch.enable_grad():
         inputs = net._with_fill(x[None])
-        passes_mean, passes_logvar = net._body(
-            inputs.expand(5, -1, -1, -1).contiguous(memory_format=torch.channels_last)
-        )
+        for count, seed in zip((3, 2), seeds, strict=True):
+            net.set_mc(True, torch.Generator().manual_seed(seed))
+            m, lv = net._body(inputs.expand(count, -1, -1, -1).contiguous(memory_format=torch.channels_last))
+            means.append(m.detach())
+            logvars.append(lv.detach())
     net.set_mc(False)
-    reference = passes_mean.detach()
+    reference = torch.cat(means)
     assert torch.allclose(mean, reference.mean(0), atol=1e-5)
     assert torch.allclose(epistemic, reference.var(0, unbiased=False), atol=1e-6) and (epistemic > 0).any()
-    assert torch.allclose(aleatoric, passes_logvar.detach().exp().mean(0), rtol=1e-4)
+    assert torch.allclose(aleatoric, torch.cat(logvars).exp().mean(0), rtol=1e-4)

@@ -17,7 +17,9 @@ also stack more than one conv (``convs_per_stage``).
 
 from __future__ import annotations
 
+import functools
 import math
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import torch
@@ -158,10 +160,18 @@ class MCDropout(nn.Module):
         self.mc = False
         self.generator: torch.Generator | None = None  # None: torch's default generator
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+        """Dropout of ``x``, its masks from ``generator`` if given, else from the module's own."""
         if self.p <= 0 or not (self.training or self.mc):
             return x
-        return _dropout(x, self.p, self.generator)
+        return _dropout(x, self.p, generator if generator is not None else self.generator)
+
+
+def _run_block(block: nn.Sequential, x: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
+    """A stage's layers on ``x``, its dropout drawing from ``generator`` (``None``: the module's own)."""
+    for layer in block:
+        x = layer(x, generator) if isinstance(layer, MCDropout) else layer(x)
+    return x
 
 
 def _block(c_in: int, c_out: int, p: float, convs: int = 1) -> nn.Sequential:
@@ -228,32 +238,38 @@ class BayesianUNet(nn.Module):
             maps.append(free_space_maps(tx, height, tuple(radio.shape), cfg))
         return FreeSpaceMaps(*(torch.stack(group).to(x.dtype) for group in zip(*maps, strict=True)))
 
-    def _body(self, x: torch.Tensor, passes: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        h = self.features(x, passes)
+    def _body(
+        self, x: torch.Tensor, passes: int | None = None, generator: torch.Generator | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        h = self.features(x, passes, generator)
         mean = torch.sigmoid(self.mean_head(h))  # the normalised unit lives in [0, 1]
         logvar = self.logvar_head(h).clamp(*LOGVAR_RANGE)
         return mean, logvar
 
-    def features(self, x: torch.Tensor, passes: int | None = None) -> torch.Tensor:
+    def features(
+        self, x: torch.Tensor, passes: int | None = None, generator: torch.Generator | None = None
+    ) -> torch.Tensor:
         """The last decoder stage's output ``(B, width, H, W)`` for the full input (fills included).
 
         With ``passes``, ``x`` is one input ``(1, C, H, W)`` and the output has ``passes``
         stochastic passes over it: the stem's convolutions, which every pass would compute
         alike (its dropout comes after them), run once, and the passes part at its dropout.
+        ``generator`` draws the dropout masks (``None``: each dropout module's own).
         """
         if passes is None:
-            skips = [self.stem(x)]
+            skips = [_run_block(self.stem, x, generator)]
         else:
             *convs, dropout = self.stem
             shared = nn.Sequential(*convs)(x)
-            skips = [dropout(shared.expand(passes, *shared.shape[1:]).contiguous(memory_format=torch.channels_last))]
+            batch = shared.expand(passes, *shared.shape[1:]).contiguous(memory_format=torch.channels_last)
+            skips = [dropout(batch, generator)]
         for stage in self.down:
-            skips.append(stage(F.max_pool2d(skips[-1], 2, ceil_mode=True)))
+            skips.append(_run_block(stage, F.max_pool2d(skips[-1], 2, ceil_mode=True), generator))
         h = skips.pop()
         for stage in self.up:
             skip = skips.pop()
             h = F.interpolate(h, size=skip.shape[-2:], mode="bilinear", align_corners=False)
-            h = stage(torch.cat([h, skip], dim=1))
+            h = _run_block(stage, torch.cat([h, skip], dim=1), generator)
         return h
 
     def set_mc(self, on: bool, generator: torch.Generator | None = None) -> None:
@@ -268,31 +284,57 @@ class BayesianUNet(nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """MC-dropout prediction for ``x`` ``(C, H, W)``: mean, epistemic and aleatoric variance ``(L, H, W)``.
 
-        The dropout masks come from ``generator`` (torch's default generator if ``None``), so a
-        caller that owns one gets the same prediction for the same input and generator state.
-
-        The ``samples`` stochastic passes run as one batch, in channels-last layout (about half
-        the time of the default layout for these small maps on CPU). With ``bf16`` the
-        convolutions run in bfloat16 (see :func:`native_bf16`); the fills, the heads' outputs
-        and the reduction over the passes stay in float32.
+        The ``samples`` stochastic passes run as :data:`PASS_GROUPS` batches in channels-last
+        layout (about half the time of the default layout for these small maps on CPU), each
+        group with its own dropout generator seeded from ``generator`` (torch's default
+        generator if ``None``): a caller that owns one gets the same prediction for the same
+        input and generator state, whatever the CPU's threads. With as many torch threads as
+        groups, the groups run side by side, one thread each: on two cores that took an S = 10
+        prediction from 25 to 17 ms, where two threads on one batch of ten scale poorly. With
+        ``bf16`` the convolutions run in bfloat16 (see :func:`native_bf16`); the fills, the
+        heads' outputs and the reduction over the passes stay in float32.
         """
         was_training = self.training
         self.eval()
-        self.set_mc(True, generator)
+        self.set_mc(True)
+        groups = [len(g) for g in torch.arange(samples).tensor_split(min(PASS_GROUPS, samples))]
+        seeds = torch.randint(0, 2**62, (len(groups),), generator=generator).tolist()
+
+        def passes(count: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
+            # grad mode and autocast are per thread: set here, where the passes run
+            with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+                mean, logvar = self._body(inputs, passes=count, generator=torch.Generator().manual_seed(seed))
+            return mean.float().contiguous(), logvar.float().contiguous()
+
+        threads = torch.get_num_threads()
         try:
-            # the fills and the stem's convolutions are deterministic: computed once, then the
-            # S passes share them
+            # the fills and the stem's convolutions are deterministic: computed once per group,
+            # then its passes share them
             inputs = self._with_fill(x.unsqueeze(0)).contiguous(memory_format=torch.channels_last)
-            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-                mean, logvar = self._body(inputs, passes=samples)
-            mean, logvar = (t.float().contiguous() for t in (mean, logvar))
+            if len(groups) > 1 and threads >= len(groups):
+                torch.set_num_threads(threads // len(groups))
+                outputs = list(_pass_pool().map(passes, groups, seeds))
+            else:
+                outputs = [passes(count, seed) for count, seed in zip(groups, seeds, strict=True)]
         finally:
+            torch.set_num_threads(threads)
             self.set_mc(False)
             self.train(was_training)
+        mean, logvar = (torch.cat(parts) for parts in zip(*outputs, strict=True))
         # torch's ``var`` over the S axis took 2.1 ms of a ~20 ms prediction; this explicit
         # form takes 0.15 ms on the default layout (0.23 ms channels-last)
         average = mean.mean(0)
         return average, (mean - average).square().mean(0), logvar.exp().mean(0)
+
+
+PASS_GROUPS = 2  # batches the S passes of :meth:`BayesianUNet.predict` run as
+
+
+@functools.lru_cache(maxsize=1)
+def _pass_pool() -> ThreadPoolExecutor:
+    """The threads :meth:`BayesianUNet.predict` runs its pass groups on (torch's kernels let go
+    of the interpreter lock, so the groups compute side by side)."""
+    return ThreadPoolExecutor(PASS_GROUPS, thread_name_prefix="unet-passes")
 
 
 def native_bf16() -> bool:
