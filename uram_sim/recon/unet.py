@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import functools
 import math
+import os
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
@@ -335,6 +336,10 @@ def _pass_pool() -> ThreadPoolExecutor:
     """The threads :meth:`BayesianUNet.predict` runs its pass groups on (torch's kernels let go
     of the interpreter lock, so the groups compute side by side)."""
     return ThreadPoolExecutor(PASS_GROUPS, thread_name_prefix="unet-passes")
+
+
+# a forked child (a benchmark's worker process) inherits the pool but not its threads
+os.register_at_fork(after_in_child=_pass_pool.cache_clear)
 
 
 def native_bf16() -> bool:
