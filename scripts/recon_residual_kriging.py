@@ -5,8 +5,9 @@ The UNet is taken as a Gaussian-process prior with its mean and the covariance
 observed cells with the scanner noise. Printed per (mask, a, ℓ): RMSE (root of the mean
 squared per-field RMSE), 90 % coverage, Spearman and seconds per update, beside the UNet
 alone and, with ``--gp``, the plain GP on the same masks and two ways of combining it with
-the UNet (session 13): the GP fitted per episode, as the plain GP is, to the residuals of
-the samples to the UNet's mean, added to that mean; and the average of the two means. The
+the UNet (session 13): a GP fitted per episode by likelihood alone (``gp_ml``: the plain
+GP's hyperprior is for radio maps, not for residuals) to the residuals of the samples to
+the UNet's mean, added to that mean; and the average of the UNet's and the GP's means. The
 numbers are in ``agents/bayes_unet/card.md``; none was adopted.
 
     .venv/bin/python scripts/recon_residual_kriging.py --fields 12 --gp
@@ -62,6 +63,8 @@ def main() -> None:
     maps, grid = load_maps(args.dataset, splits=(args.split,))
     unet = make_reconstructor("bayes_unet")
     gp = make_reconstructor("gp") if args.gp else None
+    # residuals have no mean level of their own: the GP's hyperprior is for radio maps
+    residual_gp = make_reconstructor("gp_ml") if args.gp else None
     noise = (args.noise_db / CLIP_DB) ** 2
     settings = [(a, length) for a in (0.5, 1.0, 2.0) for length in (8.0, 16.0, 32.0)]
     rng = np.random.default_rng(0)
@@ -88,7 +91,7 @@ def main() -> None:
                 results.setdefault((kind, "gp"), []).append(belief_metrics(g.mean, g.uncertainty, truth, valid))
                 residuals = replace(obs, radio=np.where(mask, obs.radio - belief.mean, 0).astype(np.float32))
                 t0 = time.perf_counter()
-                r = gp.reconstruct(residuals)
+                r = residual_gp.reconstruct(residuals)
                 row = belief_metrics(belief.mean + r.mean, r.uncertainty, truth, valid)
                 results.setdefault((kind, "UNet + GP fitted to its residuals"), []).append(
                     row | {"seconds": time.perf_counter() - t0}
