@@ -4,6 +4,7 @@ parts by name and a user adds their own with one decorator."""
 from __future__ import annotations
 
 import ast
+import functools
 import hashlib
 import importlib.util
 import inspect
@@ -137,8 +138,17 @@ def source_modules(module: str, skip: tuple[str, str] | None = None) -> dict[str
         pending += [".".join(parts[:k]) for k in range(1, len(parts))]  # importing it runs its packages
         package = name if origin.name == "__init__.py" else ".".join(parts[:-1])
         skipped = skip[1] if skip and skip[0] == name else None
-        pending += [m for m in _imports(origin.read_bytes(), package, skipped) if m.split(".")[0] == root]
+        stat = origin.stat()
+        imported = _file_imports(origin, stat.st_mtime_ns, stat.st_size, package, skipped)
+        pending += [m for m in imported if m.split(".")[0] == root]
     return found
+
+
+@functools.lru_cache(maxsize=1024)
+def _file_imports(path: Path, mtime_ns: int, size: int, package: str, skip_function: str | None) -> tuple[str, ...]:
+    """:func:`_imports` of a source file, parsed once per version of the file (a benchmark asks
+    for the same parts' code for every one of its episodes)."""
+    return tuple(_imports(path.read_bytes(), package, skip_function))
 
 
 def _source_file(module: str) -> Path | None:
