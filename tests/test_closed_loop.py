@@ -250,7 +250,10 @@ def test_a_parts_code_digest_covers_what_it_imports_and_not_the_other_parts(tmp_
     (package / "other.py").write_text("X = 2\n")
     assert source_digest("mypkg.part") == first  # a module it does not import
     (package / "helper.py").write_text("SCALE = 3\n")
-    assert source_digest("mypkg.part") != first  # imported inside a function, still its code
+    changed = source_digest("mypkg.part")
+    assert changed != first  # imported inside a function, still its code
+    (package / "helper.py").write_text('"""Scales."""\n\nSCALE = 3  # three\n')
+    assert source_digest("mypkg.part") == changed  # documentation is not code
     # GP-DKL's code covers the exact GP it conditions with and the GP module it borrows from;
     # the UNet's covers neither, though the registry's loader imports every built-in part
     dkl, unet = RECONSTRUCTORS.code_modules("gp_dkl"), RECONSTRUCTORS.code_modules("bayes_unet")

@@ -109,12 +109,31 @@ class Registry:
 
 
 def source_digest(module: str, skip: tuple[str, str] | None = None) -> str:
-    """SHA-256 over the source files of :func:`source_modules`. Read anew on every call: a
-    file edited during a session digests as edited."""
+    """SHA-256 over the code of :func:`source_modules`: each file's syntax tree without its
+    docstrings (comments and layout are not in it), so an edit to the documentation does not
+    count as a change of code. Files are read anew when they change on disk."""
     h = hashlib.sha256()
     for name, path in sorted(source_modules(module, skip).items()):
-        h.update(name.encode() + b"\0" + path.read_bytes() + b"\0")
+        stat = path.stat()
+        h.update(name.encode() + b"\0" + _code_of(path, stat.st_mtime_ns, stat.st_size) + b"\0")
     return h.hexdigest()
+
+
+@functools.lru_cache(maxsize=1024)
+def _code_of(path: Path, mtime_ns: int, size: int) -> bytes:
+    """The syntax tree of a source file without its docstrings, as text."""
+    tree = ast.parse(path.read_bytes())
+    for node in ast.walk(tree):
+        body = getattr(node, "body", None)
+        if (
+            isinstance(node, ast.Module | ast.ClassDef | ast.FunctionDef | ast.AsyncFunctionDef)
+            and body
+            and isinstance(body[0], ast.Expr)
+            and isinstance(body[0].value, ast.Constant)
+            and isinstance(body[0].value.value, str)
+        ):
+            node.body = body[1:] or [ast.Pass()]
+    return ast.dump(tree).encode()
 
 
 def source_modules(module: str, skip: tuple[str, str] | None = None) -> dict[str, Path]:

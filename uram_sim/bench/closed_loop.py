@@ -228,12 +228,20 @@ def run_task(
     return {"key": task.key} | result.row() | {"planner": task.planner}  # the name the table is keyed by
 
 
-def task_provenance(task: Task, env: RadioMappingConfig, planner_kwargs: dict[str, Any]) -> dict[str, str]:
+def task_provenance(
+    task: Task,
+    env: RadioMappingConfig,
+    planner_kwargs: dict[str, Any],
+    code: dict[tuple[str, str], str] | None = None,
+) -> dict[str, str]:
     """What an episode of ``task`` ran: by role, the SHA-256 of the trained weights it loads
     (``reconstructor``, ``planner``; a part without weights has no entry) and of the source
     code of its parts (``reconstructor_code``, ``planner_code``: :meth:`Registry.code_digest
     <uram_sim.registry.Registry.code_digest>`). Each row of the store keeps these, so a
     retrained agent, or a change to an agent's code, invalidates only the episodes it took part in.
+
+    ``code`` keeps the code digests by (role, name) across the tasks of one run, which share a
+    handful of parts.
 
     Raises:
         FileNotFoundError: a weights file is missing; the message names the part.
@@ -250,8 +258,14 @@ def task_provenance(task: Task, env: RadioMappingConfig, planner_kwargs: dict[st
             part = task.reconstructor if role == "reconstructor" else task.planner
             raise FileNotFoundError(f"{part!r}: no weights at {path}; train them or fix the path")
         digests[role] = _file_sha256(path)
-    digests["reconstructor_code"] = RECONSTRUCTORS.code_digest(parse_spec(task.reconstructor)[0])
-    digests["planner_code"] = PLANNERS.code_digest(task.planner)
+    code = {} if code is None else code
+    for role, registry, name in (
+        ("reconstructor", RECONSTRUCTORS, parse_spec(task.reconstructor)[0]),
+        ("planner", PLANNERS, task.planner),
+    ):
+        if (role, name) not in code:
+            code[role, name] = registry.code_digest(name)
+        digests[f"{role}_code"] = code[role, name]
     return digests
 
 
@@ -316,7 +330,8 @@ def run_closed_loop(cfg: ClosedLoopConfig, progress: bool = True) -> dict[str, A
     store.repair()
     tasks = plan_tasks(cfg)
     env = replace(cfg.env, dataset=cfg.dataset)
-    provenance = {t.key: task_provenance(t, env, cfg.planner_kwargs.get(t.planner, {})) for t in tasks}
+    code: dict[tuple[str, str], str] = {}
+    provenance = {t.key: task_provenance(t, env, cfg.planner_kwargs.get(t.planner, {}), code) for t in tasks}
     stamp = {
         "env": asdict(env),
         "scene": asdict(scene_config(env.camera)),

@@ -290,8 +290,9 @@ class BayesianUNet(nn.Module):
         group with its own dropout generator seeded from ``generator`` (torch's default
         generator if ``None``): a caller that owns one gets the same prediction for the same
         input and generator state, whatever the CPU's threads. With as many torch threads as
-        groups, the groups run side by side, one thread each: on two cores that took an S = 10
-        prediction from 25 to 17 ms, where two threads on one batch of ten scale poorly. With
+        groups, the groups run side by side, one thread each: on a two-core AVX2 CPU that took an
+        S = 10 prediction from 23 to 18 ms (timed alternately), where two threads on one batch
+        of ten scale poorly. With
         ``bf16`` the convolutions run in bfloat16 (see :func:`native_bf16`); the fills, the
         heads' outputs and the reduction over the passes stay in float32.
         """
