@@ -383,6 +383,58 @@ def test_fast_dropout_drops_its_rate_independently_and_keeps_the_expectation(lay
     assert not torch.equal(y, _dropout(x, 0.1))
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_dropout_keeps_exactly_the_draws_at_or_above_its_threshold_in_and_out_of_place(dtype):
+    """The keep factor, formed in float arithmetic, is the 16-bit integer comparison exactly
+    (bfloat16 inputs included), and the in-place inference path gives the training path's output."""
+    x = torch.rand(4, 8, 9, 9).add_(0.5).to(dtype).contiguous(memory_format=torch.channels_last)
+    out_of_place = _dropout(x, 0.1, torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        in_place = _dropout(x.clone(), 0.1, torch.Generator().manual_seed(1))
+    assert out_of_place.dtype == in_place.dtype == dtype and torch.equal(in_place, out_of_place)
+    n = x.numel()
+    generator = torch.Generator().manual_seed(1)
+    draws = torch.empty((n + 3) // 4, dtype=torch.int64).random_(-(2**63), None, generator=generator)
+    kept = draws.view(torch.int16)[:n] >= round(0.1 * 65536) - 32768
+    in_memory_order = in_place.permute(0, 2, 3, 1).reshape(-1)  # channels-last: channels vary fastest
+    assert torch.equal(in_memory_order != 0, kept)
+    expected = (x.float() * (1 / 0.9)).to(dtype).permute(0, 2, 3, 1).reshape(-1)
+    assert torch.equal(in_memory_order[kept], expected[kept])
+
+
+HEAP_PROBE = """
+import resource, torch
+from uram_sim.memory import retain_freed_heap
+from uram_sim.recon.unet import BayesianUNet
+torch.manual_seed(0)
+torch.set_num_threads(1)
+net, x = BayesianUNet(), torch.rand(10, 50, 50)
+def faults_per_prediction():
+    for _ in range(3):
+        net.predict(x)
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    for _ in range(5):
+        net.predict(x)
+    return (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before) / 5
+default = faults_per_prediction()
+print(default, faults_per_prediction() if retain_freed_heap() else "not-glibc")
+"""
+
+
+def test_retained_heap_spares_a_prediction_its_page_faults():
+    """In a fresh process, an S = 10 prediction of the shipped architecture faults its
+    activations' pages in again each time under glibc's defaults, and hardly at all once
+    :func:`~uram_sim.memory.retain_freed_heap` has run."""
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-c", HEAP_PROBE], capture_output=True, text=True, check=True).stdout
+    default, retained = out.split()
+    if retained == "not-glibc":
+        pytest.skip("the C library is not glibc")
+    assert float(default) > 300 and float(retained) < 0.1 * float(default), out
+
+
 def test_sparse_fill_spreads_samples_and_reports_confidence():
     fill = SparseFill(layers=2, sigmas=(1.5, 6.0))
     radio, mask = torch.zeros(1, 2, 30, 30), torch.zeros(1, 2, 30, 30)
@@ -714,7 +766,7 @@ def test_spectrum_surveying_trains_and_reconstructs(tmp_path, fixture_maps, loss
 def test_predict_shares_the_stem_and_drops_out_in_place_as_plain_passes_would():
     """The S passes of ``predict`` (in groups, each with its generator seeded from the caller's;
     the stem's convolutions run once; dropout in place) give what the same groups of passes as
-    plain batches give (dropout by ``torch.where``) under the same masks, on one thread or two."""
+    plain batches give (dropout out of place) under the same masks, on one thread or two."""
     from uram_sim.recon.unet import PASS_GROUPS
 
     torch.manual_seed(0)

@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from uram_sim.memory import retain_freed_heap
 from uram_sim.recon.belief import Belief, Observation
 from uram_sim.recon.registry import register_reconstructor
 from uram_sim.recon.unet import BayesianUNet, UNetConfig, native_bf16
@@ -43,6 +44,10 @@ class BayesUNetReconstructor:
             bfloat16 where the CPU has it in hardware (:func:`~uram_sim.recon.unet.native_bf16`).
         seed: Seed of the MC-dropout masks; :meth:`seed` restarts them (the environment does
             so at every reset, from the episode's seed).
+
+    Constructing one makes glibc keep freed memory for reuse in this process
+    (:func:`~uram_sim.memory.retain_freed_heap`): a prediction otherwise spends a fifth of its
+    time faulting in the pages of its activations.
     """
 
     name = "bayes_unet"
@@ -60,6 +65,7 @@ class BayesUNetReconstructor:
         self.bf16 = precision == "bf16" or (precision == "auto" and native_bf16())
         if threads is not None:
             torch.set_num_threads(threads)
+        retain_freed_heap()
         self.model, record = load_model(model_path)
         self.eta = float(record["eta"])
         self.samples = int(samples or record.get("samples", 10))

@@ -102,17 +102,22 @@ class SparseFill(nn.Module):
         super().__init__()
         self.layers = layers
         self.sigmas = tuple(float(s) for s in sigmas)
+        self._kernel_cache: dict[tuple[int, torch.dtype, torch.device], torch.Tensor] = {}
 
     @property
     def out_channels(self) -> int:
         return 2 * (self.layers + 1) * len(self.sigmas)
 
     def _kernels(self, n: int, like: torch.Tensor) -> torch.Tensor:
-        """``(scales, n, n)``: the 1-D Gaussians as Toeplitz matrices, truncated by the map's edges."""
-        t = torch.arange(n, dtype=like.dtype, device=like.device)
-        sigma = torch.tensor(self.sigmas, dtype=like.dtype, device=like.device)[:, None, None]
-        g = torch.exp(-0.5 * ((t[:, None] - t[None, :]) / sigma) ** 2)
-        return g / (sigma * math.sqrt(2 * math.pi))
+        """``(scales, n, n)``: the 1-D Gaussians as Toeplitz matrices, truncated by the map's edges
+        (made once per size, type and device: forming them was a quarter of the fills' time)."""
+        key = (n, like.dtype, like.device)
+        if key not in self._kernel_cache:
+            t = torch.arange(n, dtype=like.dtype, device=like.device)
+            sigma = torch.tensor(self.sigmas, dtype=like.dtype, device=like.device)[:, None, None]
+            g = torch.exp(-0.5 * ((t[:, None] - t[None, :]) / sigma) ** 2)
+            self._kernel_cache[key] = g / (sigma * math.sqrt(2 * math.pi))
+        return self._kernel_cache[key]
 
     def forward(self, radio: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         # the last channel pools every layer's samples: a sample at one altitude says much
@@ -130,12 +135,14 @@ class SparseFill(nn.Module):
 
 
 def _dropout(x: torch.Tensor, p: float, generator: torch.Generator | None = None) -> torch.Tensor:
-    """Inverted dropout at rate ``p`` (quantised to 1/65536), about twice as fast on CPU as
+    """Inverted dropout at rate ``p`` (quantised to 1/65536), several times faster on CPU than
     ``F.dropout``, whose per-element Bernoulli draws were a fifth of an S = 10 prediction.
 
     Each 64-bit draw of ``generator`` (torch's default one if ``None``) gives four 16-bit
-    uniforms, laid out in ``x``'s own memory order (channels-last included) so the masking is
-    one streaming pass.
+    integers ``b``, laid out in ``x``'s own memory order (channels-last included). A cell is
+    kept where ``b`` is at least the threshold; its factor ``clamp(b − threshold + 1, 0, 1) /
+    (1 − p)`` is formed in float32 arithmetic, exactly 0 or 1 / (1 − p), because comparing and
+    masking 16-bit integers took twice as long.
     """
     if not (x.is_contiguous() or x.is_contiguous(memory_format=torch.channels_last)):
         x = x.contiguous()
@@ -144,12 +151,11 @@ def _dropout(x: torch.Tensor, p: float, generator: torch.Generator | None = None
     # the full 64-bit range: a bare ``random_()`` stops at 2^63 - 1, whose top 16 bits are never negative
     bits = bits.random_(-(2**63), None, generator=generator).view(torch.int16)[:n]
     threshold = round(p * 65536) - 32768
-    if torch.is_grad_enabled():
-        keep = torch.as_strided(bits, x.shape, x.stride()) >= threshold
-        return torch.where(keep, x * (1.0 / (1.0 - p)), 0.0)
-    # at inference the same masks, applied in place: no temporaries (half the time)
-    drop = torch.as_strided(bits, x.shape, x.stride()) < threshold
-    return x.masked_fill_(drop, 0.0).mul_(1.0 / (1.0 - p))
+    # float32 whatever ``x`` is: bfloat16 does not hold every 16-bit integer
+    factor = bits.to(torch.float32).sub_(threshold - 1).clamp_(0.0, 1.0).mul_(1.0 / (1.0 - p))
+    factor = torch.as_strided(factor, x.shape, x.stride())
+    # at inference in place: no temporaries
+    return (x * factor).to(x.dtype) if torch.is_grad_enabled() else x.mul_(factor)
 
 
 class MCDropout(nn.Module):
@@ -242,10 +248,17 @@ class BayesianUNet(nn.Module):
     def _body(
         self, x: torch.Tensor, passes: int | None = None, generator: torch.Generator | None = None
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        h = self.features(x, passes, generator)
-        mean = torch.sigmoid(self.mean_head(h))  # the normalised unit lives in [0, 1]
-        logvar = self.logvar_head(h).clamp(*LOGVAR_RANGE)
-        return mean, logvar
+        return self._heads(self.features(x, passes, generator))
+
+    def _heads(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Mean and log-variance ``(B, L, H, W)`` from the last decoder stage's output."""
+        # both 1 × 1 heads as one matrix product over the channels: as convolutions on the
+        # channels-last layout they took torch's slow path, 3 % of a prediction
+        weight = torch.cat([self.mean_head.weight, self.logvar_head.weight]).flatten(1)
+        bias = torch.cat([self.mean_head.bias, self.logvar_head.bias])
+        out = F.linear(h.permute(0, 2, 3, 1), weight, bias).permute(0, 3, 1, 2)
+        mean, logvar = out.split(self.config.layers, dim=1)
+        return torch.sigmoid(mean), logvar.clamp(*LOGVAR_RANGE)  # the normalised unit lives in [0, 1]
 
     def features(
         self, x: torch.Tensor, passes: int | None = None, generator: torch.Generator | None = None
@@ -311,7 +324,8 @@ class BayesianUNet(nn.Module):
         threads = torch.get_num_threads()
         try:
             # the fills and the stem's convolutions are deterministic: computed once per group,
-            # then its passes share them
+            # then its passes share them (computing the stem once for both groups, on both
+            # threads before they start, was slower: 25–35 against 21–26 ms, alternately)
             inputs = self._with_fill(x.unsqueeze(0)).contiguous(memory_format=torch.channels_last)
             if len(groups) > 1 and threads >= len(groups):
                 torch.set_num_threads(threads // len(groups))
