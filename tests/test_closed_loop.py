@@ -1,5 +1,6 @@
 """The closed-loop benchmark, episode rendering and the episode runner, on the fixture dataset."""
 
+import csv
 import json
 import subprocess
 import sys
@@ -277,3 +278,26 @@ def test_registries_name_the_weights_a_part_loads(tmp_path):
         RECONSTRUCTORS.register("broken", weights_arg="weights")(lambda model_path=None: None)
     with pytest.raises(KeyError, match="no reconstructor named 'nope'"):
         RECONSTRUCTORS.weights_file("nope")
+
+
+def test_store_comparison_pairs_episodes_by_cell_across_csv_and_jsonl(tmp_path):
+    module = load_script("compare_closed_loop_stores")
+    cell = {"planner": "ppo", "reconstructor": "bayes_unet"}
+    old = [{"episode": f"e{i}", "budget_km": "1.0", "rmse": 0.1 + 0.01 * i, **cell} for i in range(4)]
+    with (tmp_path / "episodes.csv").open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(old[0]))
+        writer.writeheader()
+        writer.writerows(old)
+    # the new run: three of the old episodes, each 0.002 worse, one new episode, and a 2 km cell alone
+    new = [{**r, "budget_km": 1.0, "rmse": r["rmse"] + 0.002} for r in old[1:]]
+    new += [{**old[0], "episode": "e9", "budget_km": 1.0}, {**old[0], "budget_km": 2.0}]
+    store = tmp_path / "store"
+    store.mkdir()
+    (store / "episodes.jsonl").write_text("".join(json.dumps(r) + "\n" for r in new))
+    (row,) = module.compare(module.load_episodes(tmp_path), module.load_episodes(store))
+    assert row["episodes"] == 3 and row["budget_km"] == 1.0
+    assert row["rmse_old"] == pytest.approx(0.12) and row["rmse_new"] == pytest.approx(0.122)
+    assert row["new_minus_old"] == pytest.approx(0.002) and row["old_better_share"] == 1.0
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(FileNotFoundError, match=r"no episodes\.jsonl or episodes\.csv"):
+        module.load_episodes(tmp_path / "empty")
