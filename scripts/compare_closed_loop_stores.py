@@ -19,8 +19,6 @@ import sys
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from uram_sim.bench.paired import paired_differences
 from uram_sim.fileio import write_table_report
 
@@ -52,27 +50,20 @@ def compare(old: list[dict[str, Any]], new: list[dict[str, Any]]) -> list[dict[s
         for run, rows in (("old", old), ("new", new))
         for r in rows
     ]
-    per_run: dict[tuple, dict[str, float]] = {}
-    for r in tagged:
-        per_run.setdefault((*(r[k] for k in CELL), r["run"]), {})[r["episode"]] = r["rmse"]
-    out = []
-    for d in paired_differences(tagged, group=CELL, arm="run", unit="episode", reference="old", count_key="episodes"):
-        cell = tuple(d[k] for k in CELL)
-        runs = {run: per_run[(*cell, run)] for run in ("old", "new")}
-        common = set(runs["old"]) & set(runs["new"])
-        means = {run: float(np.mean([rmse[e] for e in common])) for run, rmse in runs.items()}
-        out.append(
-            {
-                **dict(zip(CELL, cell, strict=True)),
-                "episodes": d["episodes"],
-                "rmse_old": means["old"],
-                "rmse_new": means["new"],
-                "new_minus_old": d["rmse_diff_mean"],
-                "ci95": d["rmse_diff_ci95"],
-                "old_better_share": d["reference_better_share"],
-            }
+    return [
+        {
+            **{k: d[k] for k in CELL},
+            "episodes": d["episodes"],
+            "rmse_old": d["reference_rmse_mean"],
+            "rmse_new": d["rmse_mean"],
+            "new_minus_old": d["rmse_diff_mean"],
+            "ci95": d["rmse_diff_ci95"],
+            "old_better_share": d["reference_better_share"],
+        }
+        for d in paired_differences(
+            tagged, group=CELL, arm="run", unit="episode", reference="old", count_key="episodes"
         )
-    return out
+    ]
 
 
 def main(argv: list[str]) -> int:

@@ -558,6 +558,8 @@ def test_offline_benchmark_writes_its_tables(tmp_path, capsys):
     (pair,) = paired_against(scored, "a")
     assert pair["reconstructor"] == "b" and pair["fields"] == 3 and pair["reference_better_share"] == 1.0
     assert pair["rmse_diff_mean"] == pytest.approx(0.01 + 1e-4 / 3) and pair["rmse_diff_ci95"] < 0.001
+    # each arm's mean over the shared fields only (field 3 of "a" is not in it)
+    assert pair["reference_rmse_mean"] == pytest.approx(0.06) and pair["rmse_mean"] == pytest.approx(0.07 + 1e-4 / 3)
 
     from uram_sim.bench.recon_offline import OfflineBenchConfig, run_offline_benchmark
 

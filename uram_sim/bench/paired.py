@@ -28,9 +28,9 @@ def paired_differences(
     reference: str,
     count_key: str = "pairs",
 ) -> list[dict[str, Any]]:
-    """Per ``group`` and arm ≠ ``reference``: the mean of RMSE(arm) − RMSE(reference) over the
-    units (``unit`` values) both were scored on, its 95 % CI, and the share of those units
-    where the reference is better. ``group`` and ``arm`` name row fields."""
+    """Per ``group`` and arm ≠ ``reference``: over the units (``unit`` values) both were scored
+    on, each one's mean RMSE, the mean of RMSE(arm) − RMSE(reference), its 95 % CI, and the
+    share of those units where the reference is better. ``group`` and ``arm`` name row fields."""
     by: dict[tuple, dict[Any, float]] = defaultdict(dict)
     for r in rows:
         by[(*(r[g] for g in group), r[arm])][r[unit]] = r["rmse"]
@@ -50,6 +50,8 @@ def paired_differences(
                 arm: name,
                 "reference": reference,
                 count_key: len(common),
+                "rmse_mean": float(np.mean([per_unit[u] for u in common])),
+                "reference_rmse_mean": float(np.mean([ref[u] for u in common])),
                 "rmse_diff_mean": float(d.mean()),
                 "rmse_diff_ci95": ci95(d),
                 "reference_better_share": float(np.mean(d > 0)),
