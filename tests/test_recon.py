@@ -403,36 +403,48 @@ def test_dropout_keeps_exactly_the_draws_at_or_above_its_threshold_in_and_out_of
 
 
 HEAP_PROBE = """
-import resource, torch
-from uram_sim.memory import retain_freed_heap
-from uram_sim.recon.unet import BayesianUNet
-torch.manual_seed(0)
-torch.set_num_threads(1)
-net, x = BayesianUNet(), torch.rand(10, 50, 50)
-def faults_per_prediction():
-    for _ in range(3):
-        net.predict(x)
+import ctypes, resource, sys
+libc = ctypes.CDLL(None)
+libc.malloc.restype, libc.malloc.argtypes = ctypes.c_void_p, (ctypes.c_size_t,)
+libc.free.argtypes = (ctypes.c_void_p,)
+libc.memset.argtypes = (ctypes.c_void_p, ctypes.c_int, ctypes.c_size_t)
+if sys.argv[1] == "reconstructor":
+    from uram_sim.recon import make_reconstructor
+    make_reconstructor("bayes_unet", samples=2)
+SIZES = [megabytes << 20 for megabytes in (1, 24, 3, 12, 30, 6)]
+def faults_of_one_round():  # live at once, then all freed: a forward pass's activations
     before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-    for _ in range(5):
-        net.predict(x)
-    return (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before) / 5
-default = faults_per_prediction()
-print(default, faults_per_prediction() if retain_freed_heap() else "not-glibc")
+    blocks = [libc.malloc(size) for size in SIZES]
+    for block, size in zip(blocks, SIZES):
+        libc.memset(block, 1, size)
+    for block in blocks:
+        libc.free(block)
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
+rounds = [faults_of_one_round() for _ in range(4)]
+print(max(rounds[1:]))
 """
 
 
-def test_retained_heap_spares_a_prediction_its_page_faults():
-    """In a fresh process, an S = 10 prediction of the shipped architecture faults its
-    activations' pages in again each time under glibc's defaults, and hardly at all once
-    :func:`~uram_sim.memory.retain_freed_heap` has run."""
+def test_a_reconstructor_keeps_freed_heap_for_the_next_prediction():
+    """Blocks of 1–30 MB live at once, then freed, round after round: under glibc's defaults
+    every round faults their pages in again; in a process that has constructed the Bayesian
+    UNet reconstructor (:func:`~uram_sim.memory.retain_freed_heap`), only the first does.
+
+    The allocator's behaviour is counted directly: a prediction's own faults vary from machine
+    to machine (2176 per prediction by default and 3–11 retained here; 508 and 73 on the CI
+    machine, where a ratio of 10 between them did not hold)."""
+    import platform
     import subprocess
     import sys
 
-    out = subprocess.run([sys.executable, "-c", HEAP_PROBE], capture_output=True, text=True, check=True).stdout
-    default, retained = out.split()
-    if retained == "not-glibc":
+    if platform.libc_ver()[0] != "glibc":
         pytest.skip("the C library is not glibc")
-    assert float(default) > 300 and float(retained) < 0.1 * float(default), out
+
+    def steady_faults(mode: str) -> int:
+        cmd = [sys.executable, "-c", HEAP_PROBE, mode]
+        return int(subprocess.run(cmd, capture_output=True, text=True, check=True).stdout)
+
+    assert steady_faults("reconstructor") <= 10 < steady_faults("default")
 
 
 def test_sparse_fill_spreads_samples_and_reports_confidence():
