@@ -559,6 +559,18 @@ def test_offline_benchmark_writes_its_tables(tmp_path, capsys):
     assert names == {"rows.csv", "summary.csv", "paired.csv", "summary.md", "rmse_vs_sampling.png"}
     table = (tmp_path / "summary.md").read_text()
     assert table.count("| idw |") == 21  # 3 geometry shares × (4 i.i.d. + 3 flight masks)
+    assert "machine GFLOP/s" in table.splitlines()[0]
+    import csv
+
+    with (tmp_path / "rows.csv").open() as f:
+        speeds = {float(r["machine_gflops"]) for r in csv.DictReader(f)}
+    assert len(speeds) == 2 and min(speeds) > 0.1  # read once per field, a real throughput
+    from uram_sim.bench.recon_offline import summarize
+
+    older = {"reconstructor": "idw", "mask": "iid", "amount": 0.02, "geometry_visible": 1.0, "map": 0}
+    older |= dict.fromkeys(("rmse", "rmse_db", "coverage50", "coverage90", "coverage95", "ece", "spearman"), 0.1)
+    (cell,) = summarize([older | {"latency_ms": 2.0}])  # a row written before the machine column
+    assert cell["latency_ms"] == 2.0 and np.isnan(cell["machine_gflops"])
     assert "Paired against" not in table  # one reconstructor: nothing to pair
 
     from uram_sim.bench.recon_offline import paired_against

@@ -8,7 +8,9 @@ reconstructor and setting the benchmark records RMSE over the valid cells of all
 (normalised and dB; no-ray cells count at the 150 dB clip) and per layer, calibration
 (coverage of the 50 / 90 / 95 % Gaussian intervals of mean ± √U, expected calibration
 error over 10 levels, Spearman correlation of U with the squared error) and the latency
-of one belief update.
+of one belief update, beside the machine's float32 matrix-product throughput read before each
+field (:func:`~uram_sim.bench.machine.gemm_gflops`), so that latencies measured on machines
+of different speed can be told apart.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ from typing import Any
 import numpy as np
 from scipy import stats as sps
 
+from uram_sim.bench.machine import gemm_gflops
 from uram_sim.bench.paired import paired_differences
 from uram_sim.fileio import atomic_write_bytes, atomic_write_csv, atomic_write_text
 from uram_sim.radio.field import CLIP_DB
@@ -154,6 +157,7 @@ def run_offline_benchmark(cfg: OfflineBenchConfig, progress: Callable[[str], Non
     rng = np.random.default_rng(cfg.seed)
     for done, i in enumerate(picked, start=1):
         truth, valid = maps.target[i], maps.valid[i]
+        machine_gflops = gemm_gflops()
         for kind, amount, geo_share in _settings(cfg):
             obs, mask = observe_field(maps, grid, i, (kind, amount, geo_share), cfg, rng)
             for name, rec in recs.items():
@@ -171,6 +175,7 @@ def run_offline_benchmark(cfg: OfflineBenchConfig, progress: Callable[[str], Non
                         "reconstructor": name,
                         "observed_cells": int(mask.sum()),
                         "latency_ms": latency * 1e3,
+                        "machine_gflops": machine_gflops,
                         **m,
                     }
                 )
@@ -183,7 +188,8 @@ def summarize(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
     groups: dict[tuple, list[dict[str, Any]]] = defaultdict(list)
     for r in rows:
         groups[(r["reconstructor"], r["mask"], r["amount"], r["geometry_visible"])].append(r)
-    keys = ("rmse", "rmse_db", "coverage50", "coverage90", "coverage95", "ece", "spearman", "latency_ms")
+    keys = ("rmse", "rmse_db", "coverage50", "coverage90", "coverage95", "ece", "spearman")
+    keys += ("latency_ms", "machine_gflops")
     out = []
     for (rec, mask, amount, geo), rs in sorted(groups.items()):
         out.append(
@@ -193,10 +199,17 @@ def summarize(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
                 "amount": amount,
                 "geometry_visible": geo,
                 "fields": len(rs),
-                **{k: float(np.nanmean([r[k] for r in rs])) for k in keys},
+                **{k: _nan_mean([r.get(k, np.nan) for r in rs]) for k in keys},
             }
         )
     return out
+
+
+def _nan_mean(values: Sequence[float]) -> float:
+    """The mean of the values that are numbers; NaN if none is (a column that rows written
+    by an older version lack, such as ``machine_gflops``)."""
+    finite = [v for v in values if not np.isnan(v)]
+    return float(np.mean(finite)) if finite else float("nan")
 
 
 def _setting(row: dict[str, Any]) -> str:
@@ -213,11 +226,11 @@ def _markdown(header: Sequence[str], body: Iterable[str]) -> str:
 def markdown_table(summary: Sequence[dict[str, Any]]) -> str:
     header = ("reconstructor", "mask", "amount", "geometry", "RMSE", "RMSE dB", "cov 50", "cov 90", "cov 95", "ECE")
     return _markdown(
-        (*header, "Spearman", "ms"),
+        (*header, "Spearman", "ms", "machine GFLOP/s"),
         (
             f"{s['reconstructor']} | {_setting(s)} | {s['rmse']:.4f} | {s['rmse_db']:.2f} | {s['coverage50']:.3f} | "
             f"{s['coverage90']:.3f} | {s['coverage95']:.3f} | {s['ece']:.3f} | {s['spearman']:.3f} | "
-            f"{s['latency_ms']:.1f}"
+            f"{s['latency_ms']:.1f} | {s['machine_gflops']:.0f}"
             for s in summary
         ),
     )
