@@ -72,7 +72,9 @@ def belief_metrics(mean: np.ndarray, uncertainty: np.ndarray, truth: np.ndarray,
     u = np.maximum(uncertainty[valid], 1e-12)
     rmse = float(np.sqrt(np.mean(err**2)))
     z = np.abs(err) / np.sqrt(u)
-    rho = sps.spearmanr(u, err**2).statistic if len(err) > 2 else np.nan
+    # a rank correlation with a constant is undefined (a flat uncertainty, such as a prior's)
+    ranked = len(err) > 2 and np.ptp(u) > 0 and np.ptp(err**2) > 0
+    rho = sps.spearmanr(u, err**2).statistic if ranked else np.nan
     out = {
         "rmse": rmse,
         "rmse_db": rmse * CLIP_DB,
