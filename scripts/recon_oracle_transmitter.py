@@ -292,7 +292,7 @@ def evaluate(args: argparse.Namespace) -> None:
                 )
         print(f"oracle transmitter: field {done}/{len(picked)}", flush=True)
     out = Path(args.out_dir)
-    write_outputs(rows, out)
+    write_outputs(rows, out, grid.layer_heights_m)
     summary = out / "summary.md"
     atomic_write_text(summary, summary.read_text() + "\n" + cell_kind_table(rows) + "\n")
     print(summary.read_text())

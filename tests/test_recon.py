@@ -556,9 +556,18 @@ def test_offline_benchmark_writes_its_tables(tmp_path, capsys):
         == 0
     )
     names = {p.name for p in tmp_path.iterdir()}
-    assert names == {"rows.csv", "summary.csv", "paired.csv", "summary.md", "rmse_vs_sampling.png"}
+    assert names == {
+        "rows.csv",
+        "summary.csv",
+        "paired.csv",
+        "summary.md",
+        "rmse_vs_sampling.png",
+        "rmse_per_altitude.png",
+    }
     table = (tmp_path / "summary.md").read_text()
-    assert table.count("| idw |") == 21  # 3 geometry shares × (4 i.i.d. + 3 flight masks)
+    assert table.count("| idw |") == 2 * 21  # 3 geometry shares × (4 i.i.d. + 3 flight masks), overall and per altitude
+    per_altitude = table[table.index("## RMSE per altitude") :].splitlines()
+    assert per_altitude[2].endswith("| 10 m | 30 m |")  # the fixture's two layers, headed by their heights
     assert "machine GFLOP/s" in table.splitlines()[0]
     import csv
 
@@ -571,6 +580,14 @@ def test_offline_benchmark_writes_its_tables(tmp_path, capsys):
     older |= dict.fromkeys(("rmse", "rmse_db", "coverage50", "coverage90", "coverage95", "ece", "spearman"), 0.1)
     (cell,) = summarize([older | {"latency_ms": 2.0}])  # a row written before the machine column
     assert cell["latency_ms"] == 2.0 and np.isnan(cell["machine_gflops"])
+    from uram_sim.bench.recon_offline import altitude_table
+
+    (cell,) = summarize(
+        [older | {"rmse_layer0": 0.1, "rmse_layer1": 0.2}, older | {"rmse_layer0": 0.3, "rmse_layer1": 0.4}]
+    )
+    assert altitude_table([cell], [10.0, 30.0]).endswith("| idw | iid | 2 % | 100 % | 0.2000 | 0.3000 |")
+    with pytest.raises(ValueError, match=r"1 layer heights \[10.0\] for 2 layers"):
+        altitude_table([cell], [10.0])
     assert "Paired against" not in table  # one reconstructor: nothing to pair
 
     from uram_sim.bench.recon_offline import paired_against

@@ -361,6 +361,8 @@ def cmd_bench_recon(args: argparse.Namespace) -> None:
         summarize,
         write_outputs,
     )
+    from uram_sim.radio.dataset import dataset_dir, load_manifest
+    from uram_sim.radio.field import grid_from_doc
 
     settings = _given(iid_fractions=args.iid, trajectory_km=args.flight_km, geometry_visible=args.geometry)
     cfg = OfflineBenchConfig(
@@ -373,7 +375,8 @@ def cmd_bench_recon(args: argparse.Namespace) -> None:
     )
     rows = run_offline_benchmark(cfg)
     print(markdown_table(summarize(rows)))
-    for path in write_outputs(rows, args.out_dir):
+    heights = grid_from_doc(load_manifest(dataset_dir(args.dataset))["grid"]).layer_heights_m
+    for path in write_outputs(rows, args.out_dir, heights):
         print(f"wrote {path}")
 
 

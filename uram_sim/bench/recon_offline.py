@@ -191,7 +191,7 @@ def summarize(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
     for r in rows:
         groups[(r["reconstructor"], r["mask"], r["amount"], r["geometry_visible"])].append(r)
     keys = ("rmse", "rmse_db", "coverage50", "coverage90", "coverage95", "ece", "spearman")
-    keys += ("latency_ms", "machine_gflops")
+    keys += ("latency_ms", "machine_gflops", *layer_keys(rows))
     out = []
     for (rec, mask, amount, geo), rs in sorted(groups.items()):
         out.append(
@@ -205,6 +205,12 @@ def summarize(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
             }
         )
     return out
+
+
+def layer_keys(rows: Sequence[dict[str, Any]]) -> list[str]:
+    """The per-layer RMSE columns of the rows (``rmse_layer0`` … from the lowest layer up)."""
+    layers = {int(k.removeprefix("rmse_layer")) for r in rows for k in r if k.startswith("rmse_layer")}
+    return [f"rmse_layer{k}" for k in sorted(layers)]
 
 
 def _nan_mean(values: Sequence[float]) -> float:
@@ -235,6 +241,19 @@ def markdown_table(summary: Sequence[dict[str, Any]]) -> str:
             f"{s['latency_ms']:.1f} | {s['machine_gflops']:.0f}"
             for s in summary
         ),
+    )
+
+
+def altitude_table(summary: Sequence[dict[str, Any]], layer_heights_m: Sequence[float] | None = None) -> str:
+    """Normalised RMSE per altitude layer (each the mean over the fields of that layer's RMSE),
+    one row per reconstructor and setting; columns headed by the layers' heights when given."""
+    keys = layer_keys(summary)
+    names = [f"{h:g} m" for h in layer_heights_m] if layer_heights_m else [f"layer {k}" for k in range(len(keys))]
+    if len(names) != len(keys):
+        raise ValueError(f"{len(names)} layer heights {list(layer_heights_m or [])} for {len(keys)} layers of RMSE")
+    return _markdown(
+        ("reconstructor", "mask", "amount", "geometry", *names),
+        (f"{s['reconstructor']} | {_setting(s)} | " + " | ".join(f"{s[k]:.4f}" for k in keys) for s in summary),
     )
 
 
@@ -270,10 +289,13 @@ def paired_table(paired: Sequence[dict[str, Any]]) -> str:
     )
 
 
-def write_outputs(rows: Sequence[dict[str, Any]], out_dir: str | Path) -> list[Path]:
-    """``rows.csv``, ``summary.csv``, ``paired.csv``, ``summary.md`` (the means, then every
-    reconstructor paired against the first one benchmarked) and ``rmse_vs_sampling.png``
-    (atomically)."""
+def write_outputs(
+    rows: Sequence[dict[str, Any]], out_dir: str | Path, layer_heights_m: Sequence[float] | None = None
+) -> list[Path]:
+    """``rows.csv``, ``summary.csv``, ``paired.csv``, ``summary.md`` (the means, the RMSE per
+    altitude, then every reconstructor paired against the first one benchmarked),
+    ``rmse_vs_sampling.png`` and ``rmse_per_altitude.png`` (atomically). ``layer_heights_m``
+    [m] heads the altitude columns (``None``: the layers' indices)."""
     out = Path(out_dir)
     summary = summarize(rows)
     reference = rows[0]["reconstructor"] if rows else ""
@@ -283,16 +305,43 @@ def write_outputs(rows: Sequence[dict[str, Any]], out_dir: str | Path) -> list[P
         atomic_write_csv(out / name, data)
         paths.append(out / name)
     text = markdown_table(summary) + "\n"
+    if layer_keys(summary):
+        text += "\n## RMSE per altitude (normalised)\n\n" + altitude_table(summary, layer_heights_m) + "\n"
     if paired:
         text += f"\n## Paired against `{reference}` (same fields and masks)\n\n" + paired_table(paired) + "\n"
     atomic_write_text(out / "summary.md", text)
     paths.append(out / "summary.md")
+    for name, figure in (
+        ("rmse_vs_sampling.png", _sampling_figure(summary)),
+        ("rmse_per_altitude.png", _altitude_figure(summary, layer_heights_m)),
+    ):
+        if figure is not None:
+            atomic_write_bytes(out / name, figure)
+            paths.append(out / name)
+    return paths
+
+
+def _png(fig: Any) -> bytes:
+    import matplotlib.pyplot as plt
+
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=120, bbox_inches="tight")
+    plt.close(fig)
+    return buffer.getvalue()
+
+
+def _pyplot() -> Any:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6, 4))
+    return plt
+
+
+def _sampling_figure(summary: Sequence[dict[str, Any]]) -> bytes:
+    """RMSE against the share of cells observed i.i.d., full geometry, one line per reconstructor."""
+    fig, ax = _pyplot().subplots(figsize=(6, 4))
     for rec in sorted({s["reconstructor"] for s in summary}):
         pts = sorted(
             (s["amount"], s["rmse"])
@@ -306,9 +355,28 @@ def write_outputs(rows: Sequence[dict[str, Any]], out_dir: str | Path) -> list[P
     ax.set_title("Offline reconstruction, full geometry")
     ax.grid(alpha=0.3)
     ax.legend()
-    buffer = io.BytesIO()
-    fig.savefig(buffer, format="png", dpi=120, bbox_inches="tight")
-    plt.close(fig)
-    atomic_write_bytes(out / "rmse_vs_sampling.png", buffer.getvalue())
-    paths.append(out / "rmse_vs_sampling.png")
-    return paths
+    return _png(fig)
+
+
+def _altitude_figure(summary: Sequence[dict[str, Any]], layer_heights_m: Sequence[float] | None) -> bytes | None:
+    """RMSE per altitude layer, one panel per mask at the most geometry benchmarked, one line
+    per reconstructor; ``None`` without per-layer columns."""
+    keys = layer_keys(summary)
+    if not keys or not summary:
+        return None
+    geometry = max(s["geometry_visible"] for s in summary)
+    settings = sorted({(s["mask"], s["amount"]) for s in summary if s["geometry_visible"] == geometry})
+    altitudes = list(layer_heights_m) if layer_heights_m else list(range(len(keys)))
+    fig, axes = _pyplot().subplots(1, len(settings), figsize=(3 * len(settings), 3.4), sharey=True, squeeze=False)
+    cells = {(s["reconstructor"], s["mask"], s["amount"], s["geometry_visible"]): s for s in summary}
+    for ax, (mask, amount) in zip(axes[0], settings, strict=True):
+        for rec in sorted({s["reconstructor"] for s in summary}):
+            cell = cells.get((rec, mask, amount, geometry))
+            if cell is not None:
+                ax.plot(altitudes, [cell[k] for k in keys], marker="o", label=rec)
+        ax.set_title(f"{100 * amount:g} % i.i.d." if mask == "iid" else f"{amount:g} km flight")
+        ax.set_xlabel("altitude [m]" if layer_heights_m else "layer")
+        ax.grid(alpha=0.3)
+    axes[0][0].set_ylabel(f"RMSE (normalised), {100 * geometry:.0f} % geometry")
+    axes[0][-1].legend(fontsize=8)
+    return _png(fig)
