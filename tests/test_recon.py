@@ -481,10 +481,21 @@ def test_training_writes_the_agent_and_resumes(tmp_path):
     stats = train_bayes_unet(cfg, progress=False)
     assert stats["eta"] > 0 and 0 <= stats["coverage90"] <= 1
     out = tmp_path / "agent"
-    assert {p.name for p in out.iterdir()} >= {"model.pt", "checkpoint.pt", "log.csv", "train_config.json"}
+    assert {p.name for p in out.iterdir()} >= {
+        "model.pt",
+        "checkpoint.pt",
+        "log.csv",
+        "train_config.json",
+        "tensorboard",
+    }
     train_bayes_unet(replace(cfg, epochs=3), progress=False)
     rows = (out / "log.csv").read_text().splitlines()
     assert len(rows) == 4 and rows[-1].startswith("3,")  # header + epochs 1..3, the third one resumed
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = EventAccumulator(str(out / "tensorboard"))
+    events.Reload()
+    assert [s.step for s in events.Scalars("log/val_rmse")] == [1, 2, 3]  # the CSV's curves, live in TensorBoard
     rec = make_reconstructor("bayes_unet", model_path=out / "model.pt", samples=4)
     maps = load_maps("fixture", splits=("eval",))[0]
     belief = rec.reconstruct(_observation(maps.target[0], maps.valid[0], 0.05))
@@ -798,6 +809,7 @@ def test_spectrum_surveying_trains_and_reconstructs(tmp_path, fixture_maps, loss
     net, log = train_spectrum_surveying(fixture_maps, GRID, cfg, train_cfg=tcfg, out_dir=out, val_fraction=0.5)
     assert log[:2] == full[:2] and [r["epoch"] for r in log] == [1, 2, 3, 4]
     assert len((out / "log.csv").read_text().splitlines()) == 5
+    assert [p.name for p in (out / "tensorboard").iterdir()] == ["events.out.tfevents.log"]
     assert len(log) == 4 and np.isfinite([r["loss"] for r in log]).all() and all("val_rmse" in r for r in log)
     save_spectrum_surveying(net, tmp_path / "ss.pt")
     belief = make_reconstructor("spectrum_surveying", model_path=tmp_path / "ss.pt").reconstruct(

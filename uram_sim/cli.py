@@ -20,7 +20,8 @@ from uram_sim.city.procedural import STYLE_NAMES, ProceduralCityConfig, generate
 from uram_sim.city.sources import SOURCE_HELP, load_source
 from uram_sim.city.stats import TileSetStats, stats_table, tile_set_stats
 from uram_sim.city.tiling import TilingConfig, tile_city
-from uram_sim.fileio import atomic_write_csv, atomic_write_text
+from uram_sim.fileio import atomic_write_text
+from uram_sim.training_log import write_training_log
 
 
 class UsageError(Exception):
@@ -404,7 +405,7 @@ def cmd_train_gp_att(args: argparse.Namespace) -> None:
     model, log = train_gp_att(maps, grid, config, progress=True)
     out = Path(args.out_dir)
     save_gp_att(model, out / "model.pt", {"dataset": args.dataset, "train_maps": len(maps.target), "log": log})
-    atomic_write_csv(out / "log.csv", log)
+    write_training_log(out, log, step_key="step")
     print(f"wrote {out / 'model.pt'}")
 
 

@@ -22,8 +22,9 @@ import numpy as np
 
 from uram_sim.envs.radio_mapping import RadioMappingConfig, RadioMappingEnv
 from uram_sim.envs.rollout import run_episode
-from uram_sim.fileio import atomic_write_bytes, atomic_write_csv, atomic_write_text
+from uram_sim.fileio import atomic_write_bytes, atomic_write_text
 from uram_sim.policy.planner import PolicyPlanner
+from uram_sim.training_log import write_training_log
 
 
 @dataclass(frozen=True)
@@ -182,8 +183,8 @@ def _save(
     atomic_write_bytes(out / "checkpoint.zip", buffer.getvalue())
     if final:  # the shipped policy (what `make_planner("ppo")` loads)
         atomic_write_bytes(out / "model.zip", buffer.getvalue())
-    atomic_write_csv(out / "eval.csv", evals)
-    atomic_write_csv(out / "progress.csv", progress)
+    write_training_log(out, evals, "eval.csv", step_key="step")
+    write_training_log(out, progress, "progress.csv", step_key="step")
     _plot(out / "learning_curve.png", evals, progress)
 
 

@@ -228,9 +228,9 @@ def train_spectrum_surveying(
     are written there atomically after every epoch, and ``resume`` continues from the
     checkpoint (which must be of the same settings).
     """
-    from uram_sim.fileio import atomic_write_csv
     from uram_sim.recon.train import TrainConfig, curriculum_keep, make_inputs, split_validation
     from uram_sim.recon.unet import gaussian_nll
+    from uram_sim.training_log import write_training_log
 
     cfg = config or SSConfig(layers=maps.target.shape[1])
     tcfg = train_cfg or TrainConfig()
@@ -308,7 +308,7 @@ def train_spectrum_surveying(
             log.append(row)
             if ckpt_path is not None:
                 ckpt_path.parent.mkdir(parents=True, exist_ok=True)
-                atomic_write_csv(ckpt_path.parent / "log.csv", log)
+                write_training_log(ckpt_path.parent, log)
                 save_torch(
                     {
                         "model": net.state_dict(),

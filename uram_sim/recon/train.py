@@ -29,7 +29,7 @@ from tqdm import tqdm
 from uram_sim.city.cityfile import load_city
 from uram_sim.city.cuboids import cuboid_city
 from uram_sim.city.raster import rasterize_city
-from uram_sim.fileio import atomic_write_csv, atomic_write_text
+from uram_sim.fileio import atomic_write_text
 from uram_sim.radio.dataset import dataset_dir, load_manifest
 from uram_sim.radio.field import grid_from_doc, load_shard, normalize_gain_db, valid_cells
 from uram_sim.radio.scanner import ScannerConfig
@@ -44,6 +44,7 @@ from uram_sim.recon.masks import (
 )
 from uram_sim.recon.storage import save_torch
 from uram_sim.recon.unet import BayesianUNet, UNetConfig, gaussian_nll
+from uram_sim.training_log import write_training_log
 
 # validation and η use the offline benchmark's headline settings (``../shared/BENCHMARK.md``)
 VALIDATION_KEEP = 0.02
@@ -389,7 +390,7 @@ def train_bayes_unet(
         if len(val.target):
             row |= _validate(model, val, cfg, grid)
         rows.append(row)
-        atomic_write_csv(log_path, rows)
+        write_training_log(out, rows)
         save_torch(
             {
                 "model": model.state_dict(),
