@@ -224,8 +224,9 @@ def train_spectrum_surveying(
 
     With ``val_fraction`` > 0 that share of the scenes is held out, and every epoch's log
     row gets the validation RMSE of the mean at the offline benchmark's headline settings
-    (as the UNet's training reports it). With ``out_dir``, ``checkpoint.pt`` and ``log.csv``
-    are written there atomically after every epoch, and ``resume`` continues from the
+    (as the UNet's training reports it). With ``out_dir``, ``checkpoint.pt``, ``log.csv`` and
+    its TensorBoard mirror (``tensorboard/``) are written there atomically after every epoch,
+    and ``resume`` continues from the
     checkpoint (which must be of the same settings).
     """
     from uram_sim.recon.train import TrainConfig, curriculum_keep, make_inputs, split_validation

@@ -9,7 +9,8 @@ validation scenes (the Gaussian intervals of U covering the errors at every leve
 stored with the weights; :func:`recalibrate` fits it again for a trained model.
 
 Checkpoints are written atomically after every epoch; ``resume=True`` continues from the
-last one. ``log.csv`` gets one row per epoch.
+last one. ``log.csv`` gets one row per epoch, and ``tensorboard/`` the same curves
+(:func:`~uram_sim.training_log.write_training_log`).
 """
 
 from __future__ import annotations
@@ -57,7 +58,8 @@ class TrainConfig:
 
     Attributes:
         dataset: Dataset name or folder.
-        out_dir: Where the agent goes (``model.pt``, ``checkpoint.pt``, ``log.csv``, ``train_config.json``).
+        out_dir: Where the agent goes (``model.pt``, ``checkpoint.pt``, ``log.csv``, ``tensorboard/``,
+            ``train_config.json``).
         epochs: Training epochs.
         batch_size: Maps per minibatch.
         learning_rate: Adam's initial step; cosine annealing to 0.
