@@ -97,9 +97,9 @@ def test_train_policy_writes_the_agent_and_resumes(tmp_path):
     result = train_policy(cfg)
     assert {"eval_rmse", "eval_sigma", "eval_crash_share"} <= set(result)
     out = tmp_path / "agent"
-    assert {"checkpoint.zip", "model.zip", "eval.csv", "progress.csv", "learning_curve.png", "train_config.json"} | {
-        "tensorboard"
-    } <= {p.name for p in out.iterdir()}
+    written = {p.name for p in out.iterdir()}
+    assert {"checkpoint.zip", "model.zip", "eval.csv", "progress.csv", "learning_curve.png"} <= written
+    assert {"train_config.json", "tensorboard"} <= written
     # the shipped policy flies through the planner interface, like every baseline
     from uram_sim.envs import RadioMappingEnv
     from uram_sim.envs.rollout import run_episode

@@ -34,3 +34,4 @@ def test_the_events_hold_exactly_the_csvs_rows_after_a_resume(tmp_path):
         write_training_log(tmp_path, rows, "progress.csv", step_key="step")
     with pytest.raises(ValueError, match="whole numbers"):
         write_training_log(tmp_path, [{"step": 1.5, "loss": 0.1}], "progress.csv", step_key="step")
+    assert not (tmp_path / "progress.csv").exists()  # bad rows write nothing

@@ -35,19 +35,20 @@ def write_training_log(
     Returns the CSV's and the event file's paths.
 
     Raises:
-        ValueError: a row without ``step_key``, or whose step is not a whole number.
+        ValueError: a row without ``step_key``, or whose step is not a whole number (then
+            nothing is written).
     """
+    scalars = [(_step(row, step_key), _numbers(row, step_key)) for row in rows]  # checked before anything is written
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     csv_path = out / csv_name
     atomic_write_csv(csv_path, rows)
-    return csv_path, _write_events(out / TENSORBOARD_DIR, Path(csv_name).stem, rows, step_key)
+    return csv_path, _write_events(out / TENSORBOARD_DIR, Path(csv_name).stem, scalars)
 
 
-def _write_events(folder: Path, run: str, rows: Sequence[Mapping[str, Any]], step_key: str) -> Path:
+def _write_events(folder: Path, run: str, scalars: Sequence[tuple[int, dict[str, float]]]) -> Path:
     from torch.utils.tensorboard import SummaryWriter
 
-    scalars = [(_step(row, step_key), _numbers(row, step_key)) for row in rows]
     folder.mkdir(parents=True, exist_ok=True)
     target = folder / f"events.out.tfevents.{run}"  # TensorBoard reads any file named *tfevents*
     with tempfile.TemporaryDirectory(dir=folder, prefix=".writing-") as scratch:

@@ -3,8 +3,8 @@
 The machines the project runs on are virtual, and a core's speed moves with what else the
 host runs. On the same kind of 2-core VM the Bayesian UNet's S = 10 update took 18–20 ms in
 one session and 20–29 ms in the next, for the same code, and in the second a 1024² float32
-matrix product ran at 52–74 GFLOP/s per core from one minute to the next. A latency is only comparable across runs next
-to a reading of the machine taken beside it.
+matrix product ran at 52–74 GFLOP/s per core from one minute to the next. A latency is only
+comparable across runs next to a reading of the machine taken beside it.
 """
 
 from __future__ import annotations
