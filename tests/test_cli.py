@@ -149,3 +149,16 @@ def test_bench_sim_reports_ratios(tmp_path, capsys):
     assert all(0 < row["ratio_to_raw_mj_step"] < 1.5 for row in doc["loops"])
     assert {r["resolution"] for r in doc["depth_frame_rates"]} == {"32x32", "64x64", "128x128", "256x256"}
     assert "real-time factor" in capsys.readouterr().out
+
+
+def test_unet_channel_multipliers_are_five_positive_whole_numbers(capsys):
+    from uram_sim.cli import build_parser
+
+    args = build_parser().parse_args(["train", "recon", "--multipliers", "1,1,2,8,8"])
+    assert args.multipliers == (1, 1, 2, 8, 8)
+    assert build_parser().parse_args(["train", "recon"]).multipliers is None  # UNetConfig's default
+    for bad in ("1,2,3", "1,2,4,8,0", "1,2,4,8,1.5", "a,b"):
+        with pytest.raises(SystemExit) as err:
+            build_parser().parse_args(["train", "recon", "--multipliers", bad])
+        assert err.value.code == 2
+        assert "five positive whole multipliers" in capsys.readouterr().err

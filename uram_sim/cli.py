@@ -169,6 +169,17 @@ def _numbers(text: str) -> tuple[float, ...]:
     return values
 
 
+def _multipliers(text: str) -> tuple[int, ...]:
+    """An argparse type: the five positive channel multipliers of the UNet's stem and encoder
+    stages, e.g. ``1,2,4,8,8``."""
+    values = _floats(text)
+    if len(values) != 5 or any(v < 1 or v != int(v) for v in values):
+        raise argparse.ArgumentTypeError(
+            f"{text!r} is not five positive whole multipliers (stem and four encoder stages); write e.g. 1,2,4,8,8"
+        )
+    return tuple(int(v) for v in values)
+
+
 def cmd_fly(args: argparse.Namespace) -> None:
     from uram_sim.sim.flight import DroneSim, TrackerConfig
     from uram_sim.sim.scene import DepthCameraConfig, SceneConfig, compile_scene
@@ -340,6 +351,7 @@ def cmd_train_recon(args: argparse.Namespace) -> None:
         **_given(floor_share=args.floor_share),
         unet=UNetConfig(
             width=args.width,
+            multipliers=args.multipliers or UNetConfig.multipliers,
             fill_sigmas=() if args.no_fill else UNetConfig.fill_sigmas,
             convs_per_stage=args.convs_per_stage,
             free_space=FreeSpaceConfig() if args.free_space else None,
@@ -676,6 +688,11 @@ def build_parser() -> argparse.ArgumentParser:
     trec.add_argument("--batch-size", type=int, default=64)
     trec.add_argument("--lr", type=float, default=1e-3)
     trec.add_argument("--width", type=int, default=16, help="channels of the first UNet stage")
+    trec.add_argument(
+        "--multipliers",
+        type=_multipliers,
+        help="channel multipliers of the stem and the four encoder stages (default: 1,2,4,8,8)",
+    )
     trec.add_argument("--trajectory-mask-prob", type=float, default=0.5, help="share of flight-shaped radio masks")
     trec.add_argument(
         "--iid-keep-min",
