@@ -691,7 +691,7 @@ def build_parser() -> argparse.ArgumentParser:
     trec.add_argument(
         "--multipliers",
         type=_multipliers,
-        help="channel multipliers of the stem and the four encoder stages (default: 1,2,4,8,8)",
+        help="channel multipliers of the stem and the four encoder stages (default: 1,1,2,8,8)",
     )
     trec.add_argument("--trajectory-mask-prob", type=float, default=0.5, help="share of flight-shaped radio masks")
     trec.add_argument(
