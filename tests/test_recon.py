@@ -624,6 +624,59 @@ def test_offline_benchmark_writes_its_tables(tmp_path, capsys):
     assert [r["rmse"] for r in plain] != [r["rmse"] for r in floored]  # censored samples: other beliefs
 
 
+def test_offline_benchmark_repeats_its_timing_without_moving_the_scores():
+    from uram_sim.bench.recon_offline import OfflineBenchConfig, run_offline_benchmark
+
+    calls = []
+
+    @register_reconstructor("test-noisy")
+    class Noisy:
+        """Draws from its own generator and from NumPy's global one: a repeat on the scored
+        object, or one that left the global state moved, would change every later belief."""
+
+        name = "test-noisy"
+
+        def __init__(self):
+            self.rng = np.random.default_rng(0)
+
+        def reconstruct(self, obs):
+            calls.append(self)
+            shape = obs.radio.shape
+            mean = 0.4 + 0.05 * self.rng.random(shape) + 0.05 * np.random.random(shape)  # noqa: NPY002
+            return Belief(mean.astype(np.float32), np.full(shape, 0.01, np.float32), np.zeros(shape, np.float32))
+
+    cfg = OfflineBenchConfig(
+        dataset="fixture",
+        reconstructors=("test-noisy",),
+        iid_fractions=(0.1,),
+        trajectory_km=(),
+        geometry_visible=(1.0,),
+    )
+    np.random.seed(1)  # noqa: NPY002
+    once = run_offline_benchmark(cfg, progress=lambda _: None)
+    calls_once = len(calls)
+    np.random.seed(1)  # noqa: NPY002
+    thrice = run_offline_benchmark(replace(cfg, latency_repeats=3), progress=lambda _: None)
+    assert [r["rmse"] for r in thrice] == [r["rmse"] for r in once]
+    scored = len(once)
+    assert len(calls) - calls_once == 1 + 3 * scored  # the warm-up, then each row's three timed calls
+    assert len(set(map(id, calls[calls_once:]))) == 2  # two of them on a copy
+    assert all(r["latency_ms"] > 0 for r in thrice)
+
+    with pytest.raises(ValueError, match="latency_repeats must be at least 1, got 0"):
+        replace(cfg, latency_repeats=0)
+
+    @register_reconstructor("test-uncopyable")
+    class Uncopyable(Noisy):
+        name = "test-uncopyable"
+
+        def __deepcopy__(self, memo):
+            raise TypeError("holds a live handle")
+
+    with pytest.raises(ValueError, match=r"'test-uncopyable' cannot be copied.*--latency-repeats 1"):
+        run_offline_benchmark(replace(cfg, reconstructors=("test-uncopyable",), latency_repeats=2), lambda _: None)
+
+
 def test_gp_dkl_pretrains_and_conditions_on_samples(tmp_path, fixture_maps):
     from uram_sim.recon.gp_dkl import DKLConfig, pretrain_gp_dkl, save_gp_dkl
 

@@ -384,6 +384,7 @@ def cmd_bench_recon(args: argparse.Namespace) -> None:
         max_maps=args.max_maps,
         floor_gain_db=args.floor_db,
         seed=args.seed,
+        latency_repeats=args.latency_repeats,
         **settings,
     )
     rows = run_offline_benchmark(cfg)
@@ -643,6 +644,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="censor the samples at this path gain [dB], as the closed loop's scanner does (-120); default: no floor",
     )
     brec.add_argument("--seed", type=int, default=0)
+    brec.add_argument(
+        "--latency-repeats",
+        type=int,
+        default=1,
+        help="timed calls per field and setting; the latency is their median (the scores stay those of one call)",
+    )
     brec.add_argument("--out-dir", default="bench-recon")
     brec.set_defaults(func=cmd_bench_recon)
 

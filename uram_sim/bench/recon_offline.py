@@ -8,14 +8,17 @@ reconstructor and setting the benchmark records RMSE over the valid cells of all
 (normalised and dB; no-ray cells count at the 150 dB clip) and per layer, calibration
 (coverage of the 50 / 90 / 95 % Gaussian intervals of mean ± √U, expected calibration
 error over 10 levels, Spearman correlation of U with the squared error) and the latency
-of one belief update, beside the machine's float32 matrix-product throughput read before each
-field (:func:`~uram_sim.bench.machine.gemm_gflops`), so that latencies measured on machines
+of one belief update (the median of ``latency_repeats`` timed calls), beside the machine's
+float32 matrix-product throughput read before each field
+(:func:`~uram_sim.bench.machine.gemm_gflops`), so that latencies measured on machines
 of different speed can be told apart.
 """
 
 from __future__ import annotations
 
+import copy
 import io
+import random
 import time
 from collections import defaultdict
 from collections.abc import Callable, Iterable, Sequence
@@ -53,6 +56,12 @@ class OfflineBenchConfig:
         max_maps: Use at most this many test fields, spread evenly over the field list so
             every test scene is represented (``None``: all).
         seed: Seed of the masks.
+        latency_repeats: Timed calls per field, setting and reconstructor; a row's latency is
+            their median, so a moment of preemption by the host does not count as the
+            reconstructor's (single calls of the same S = 10 update ranged from 12 to 37 ms on
+            one VM). The calls after the scored one go to a copy of the reconstructor, with
+            the global random states put back after them, so the beliefs scored are those of
+            a run with one call.
     """
 
     dataset: str = "uram-150"
@@ -64,6 +73,11 @@ class OfflineBenchConfig:
     floor_gain_db: float | None = None
     max_maps: int | None = None
     seed: int = 0
+    latency_repeats: int = 1
+
+    def __post_init__(self) -> None:
+        if self.latency_repeats < 1:
+            raise ValueError(f"latency_repeats must be at least 1, got {self.latency_repeats}")
 
 
 def belief_metrics(mean: np.ndarray, uncertainty: np.ndarray, truth: np.ndarray, valid: np.ndarray) -> dict[str, float]:
@@ -148,6 +162,38 @@ def warm_up(reconstructors: Iterable[Any], maps: MapSet, grid: Any, i: int, cfg:
         rec.reconstruct(obs)
 
 
+def timing_twin(name: str, reconstructor: Any) -> Any:
+    """A copy of a reconstructor for the repeated timing calls, which must not move the
+    scored reconstructor's random state."""
+    try:
+        return copy.deepcopy(reconstructor)
+    except Exception as err:  # a user's reconstructor may hold what cannot be copied
+        raise ValueError(
+            f"reconstructor {name!r} cannot be copied for repeated timing ({err}); "
+            f"time it with one call per field (latency_repeats=1, `--latency-repeats 1`)"
+        ) from err
+
+
+def timed_calls(reconstructor: Any, observation: Observation, calls: int) -> list[float]:
+    """Seconds of each of ``calls`` belief updates, with Python's, NumPy's and torch's global
+    random states as they were before, so later fields draw as if these calls had not run."""
+    import torch
+
+    # the legacy global NumPy state on purpose: a user's reconstructor may draw from it
+    saved = random.getstate(), np.random.get_state(), torch.get_rng_state()  # noqa: NPY002
+    seconds = []
+    try:
+        for _ in range(calls):
+            t0 = time.perf_counter()
+            reconstructor.reconstruct(observation)
+            seconds.append(time.perf_counter() - t0)
+    finally:
+        random.setstate(saved[0])
+        np.random.set_state(saved[1])  # noqa: NPY002
+        torch.set_rng_state(saved[2])
+    return seconds
+
+
 def run_offline_benchmark(cfg: OfflineBenchConfig, progress: Callable[[str], None] = print) -> list[dict[str, Any]]:
     """One row per (field, setting, reconstructor)."""
     maps, grid = load_maps(cfg.dataset, splits=("rl", "eval"))
@@ -156,6 +202,7 @@ def run_offline_benchmark(cfg: OfflineBenchConfig, progress: Callable[[str], Non
     rows = []
 
     warm_up(recs.values(), maps, grid, picked[0], cfg)
+    twins = {name: timing_twin(name, rec) for name, rec in recs.items()} if cfg.latency_repeats > 1 else {}
     rng = np.random.default_rng(cfg.seed)
     for done, i in enumerate(picked, start=1):
         truth, valid = maps.target[i], maps.valid[i]
@@ -165,7 +212,9 @@ def run_offline_benchmark(cfg: OfflineBenchConfig, progress: Callable[[str], Non
             for name, rec in recs.items():
                 t0 = time.perf_counter()
                 belief = rec.reconstruct(obs)
-                latency = time.perf_counter() - t0
+                seconds = [time.perf_counter() - t0]
+                if name in twins:
+                    seconds += timed_calls(twins[name], obs, cfg.latency_repeats - 1)
                 m = belief_metrics(belief.mean, belief.uncertainty, truth, valid)
                 rows.append(
                     {
@@ -176,7 +225,7 @@ def run_offline_benchmark(cfg: OfflineBenchConfig, progress: Callable[[str], Non
                         "geometry_visible": geo_share,
                         "reconstructor": name,
                         "observed_cells": int(mask.sum()),
-                        "latency_ms": latency * 1e3,
+                        "latency_ms": float(np.median(seconds)) * 1e3,
                         "machine_gflops": machine_gflops,
                         **m,
                     }
