@@ -58,8 +58,8 @@ class OfflineBenchConfig:
         seed: Seed of the masks.
         latency_repeats: Timed calls per field, setting and reconstructor; a row's latency is
             their median, so a moment of preemption by the host does not count as the
-            reconstructor's (single calls of the same S = 10 update ranged from 12 to 37 ms on
-            one VM). The calls after the scored one go to a copy of the reconstructor, with
+            reconstructor's (single calls of the same S = 10 update ranged from 11.6 to 42 ms
+            within one run on a 2-core VM). The calls after the scored one go to a copy of the reconstructor, with
             the global random states put back after them, so the beliefs scored are those of
             a run with one call.
     """
@@ -174,6 +174,13 @@ def timing_twin(name: str, reconstructor: Any) -> Any:
         ) from err
 
 
+def timed_update(reconstructor: Any, observation: Observation) -> tuple[Any, float]:
+    """The belief of one update and its wall time [s]."""
+    t0 = time.perf_counter()
+    belief = reconstructor.reconstruct(observation)
+    return belief, time.perf_counter() - t0
+
+
 def timed_calls(reconstructor: Any, observation: Observation, calls: int) -> list[float]:
     """Seconds of each of ``calls`` belief updates, with Python's, NumPy's and torch's global
     random states as they were before, so later fields draw as if these calls had not run."""
@@ -181,12 +188,8 @@ def timed_calls(reconstructor: Any, observation: Observation, calls: int) -> lis
 
     # the legacy global NumPy state on purpose: a user's reconstructor may draw from it
     saved = random.getstate(), np.random.get_state(), torch.get_rng_state()  # noqa: NPY002
-    seconds = []
     try:
-        for _ in range(calls):
-            t0 = time.perf_counter()
-            reconstructor.reconstruct(observation)
-            seconds.append(time.perf_counter() - t0)
+        seconds = [timed_update(reconstructor, observation)[1] for _ in range(calls)]
     finally:
         random.setstate(saved[0])
         np.random.set_state(saved[1])  # noqa: NPY002
@@ -210,9 +213,8 @@ def run_offline_benchmark(cfg: OfflineBenchConfig, progress: Callable[[str], Non
         for kind, amount, geo_share in _settings(cfg):
             obs, mask = observe_field(maps, grid, i, (kind, amount, geo_share), cfg, rng)
             for name, rec in recs.items():
-                t0 = time.perf_counter()
-                belief = rec.reconstruct(obs)
-                seconds = [time.perf_counter() - t0]
+                belief, first_s = timed_update(rec, obs)
+                seconds = [first_s]
                 if name in twins:
                     seconds += timed_calls(twins[name], obs, cfg.latency_repeats - 1)
                 m = belief_metrics(belief.mean, belief.uncertainty, truth, valid)
