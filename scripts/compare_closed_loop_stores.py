@@ -8,6 +8,10 @@ closed-loop``), or a folder holding one. A cell is a (budget, planner, reconstru
 episode is paired by its manifest id. After a change that should not move the results (a
 faster implementation, a refactor), every difference should sit within its CI; after one
 that should, this says by how much, on the same episodes.
+
+``--pair-planner NEW=OLD`` pairs the new run's planner ``NEW`` with the old run's ``OLD``
+instead of with its namesake: a candidate policy (``ppo@runs/x/model.zip``) against the shipped
+one (``ppo``), or against another planner flown on the same episodes (``lawnmower``).
 """
 
 from __future__ import annotations
@@ -43,6 +47,27 @@ def load_episodes(path: str | Path) -> list[dict[str, Any]]:
     return [{"episode": r["episode"], "rmse": float(r["rmse"]), **{k: r[k] for k in CELL}} for r in rows]
 
 
+def pair_planners(new: list[dict[str, Any]], pairs: list[str]) -> list[dict[str, Any]]:
+    """``new`` with each ``NEW=OLD`` of ``pairs`` applied: planner ``NEW`` renamed ``OLD``, its namesake dropped."""
+    renames: dict[str, str] = {}
+    for pair in pairs:
+        new_name, sep, old_name = pair.partition("=")
+        if not sep or not new_name or not old_name:
+            raise ValueError(f"--pair-planner {pair!r}: expected NEW=OLD, e.g. ppo@runs/x/model.zip=ppo")
+        renames[new_name] = old_name
+    flown = {r["planner"] for r in new}
+    missing = sorted(set(renames) - flown)
+    if missing:
+        raise ValueError(f"--pair-planner: the new run has no planner {missing}; it flew {sorted(flown)}")
+    # a planner of the new run that keeps its name but is a target of a rename would pair twice
+    targets = set(renames.values())
+    return [
+        {**r, "planner": renames.get(r["planner"], r["planner"])}
+        for r in new
+        if r["planner"] in renames or r["planner"] not in targets
+    ]
+
+
 def compare(old: list[dict[str, Any]], new: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """Per cell: episodes in both runs, each run's mean RMSE over them, new − old and its CI."""
     tagged = [
@@ -70,14 +95,28 @@ def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("old", help="the earlier run: a store, a report folder or its episodes file")
     ap.add_argument("new", help="the later run")
+    ap.add_argument(
+        "--pair-planner",
+        action="append",
+        default=[],
+        metavar="NEW=OLD",
+        help="pair the new run's planner NEW with the old run's OLD (repeatable)",
+    )
     ap.add_argument("--out-dir", default=None, help="write summary.md and pairs.csv here (default: print only)")
     args = ap.parse_args(argv)
-    rows = compare(load_episodes(args.old), load_episodes(args.new))
+    try:
+        new = pair_planners(load_episodes(args.new), args.pair_planner)
+    except ValueError as err:
+        print(err, file=sys.stderr)
+        return 2
+    rows = compare(load_episodes(args.old), new)
     if not rows:
         print("the two runs share no episode of any cell", file=sys.stderr)
         return 1
     lines = [
-        f"New − old RMSE (normalised), paired by episode; old `{args.old}`, new `{args.new}`.",
+        f"New − old RMSE (normalised), paired by episode; old `{args.old}`, new `{args.new}`"
+        + "".join(f"; new `{p.partition('=')[0]}` paired as `{p.partition('=')[2]}`" for p in args.pair_planner)
+        + ".",
         "Each run's mean is over the paired episodes only.",
         "",
         "| budget km | planner | reconstructor | episodes | old | new | new − old, mean ± 95 % CI | old better |",

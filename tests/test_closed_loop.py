@@ -301,3 +301,19 @@ def test_store_comparison_pairs_episodes_by_cell_across_csv_and_jsonl(tmp_path):
     (tmp_path / "empty").mkdir()
     with pytest.raises(FileNotFoundError, match=r"no episodes\.jsonl or episodes\.csv"):
         module.load_episodes(tmp_path / "empty")
+
+
+def test_store_comparison_pairs_a_renamed_planner_with_its_counterpart():
+    module = load_script("compare_closed_loop_stores")
+    cell = {"budget_km": 1.0, "reconstructor": "bayes_unet"}
+    old = [{"episode": f"e{i}", "planner": "lawnmower", "rmse": 0.1, **cell} for i in range(3)]
+    new = [{"episode": f"e{i}", "planner": "ppo@runs/x.zip", "rmse": 0.09, **cell} for i in range(3)]
+    new += [{"episode": f"e{i}", "planner": "lawnmower", "rmse": 0.5, **cell} for i in range(3)]
+    (row,) = module.compare(old, module.pair_planners(new, ["ppo@runs/x.zip=lawnmower"]))
+    # the candidate is paired with the old lawnmower, and the new run's own lawnmower is left out
+    assert row["planner"] == "lawnmower" and row["episodes"] == 3
+    assert row["new_minus_old"] == pytest.approx(-0.01)
+    with pytest.raises(ValueError, match="expected NEW=OLD"):
+        module.pair_planners(new, ["ppo"])
+    with pytest.raises(ValueError, match=r"has no planner \['cmaes'\]"):
+        module.pair_planners(new, ["cmaes=ppo"])
