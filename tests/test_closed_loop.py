@@ -274,6 +274,14 @@ def test_registries_name_the_weights_a_part_loads(tmp_path):
 
     assert PLANNERS.weights_file("ppo") == DEFAULT_POLICY and PLANNERS.weights_file("greedy") is None
     assert PLANNERS.weights_file("ppo", path="other.zip") == Path("other.zip")
+    assert PLANNERS.weights_file("ppo@other.zip") == Path("other.zip")
+    assert PLANNERS.code_digest("ppo@other.zip") == PLANNERS.code_digest("ppo")
+    with pytest.raises(ValueError, match="'greedy' has no trained weights"):
+        PLANNERS.make("greedy@x.zip")
+    with pytest.raises(ValueError, match="needs a path after '@'"):
+        reconstructor_weights_file("bayes_unet@")
+    with pytest.raises(ValueError, match="also given as path="):
+        PLANNERS.weights_file("ppo@a.zip", path="b.zip")
     with pytest.raises(ValueError, match="takes no argument 'weights'"):
         RECONSTRUCTORS.register("broken", weights_arg="weights")(lambda model_path=None: None)
     with pytest.raises(KeyError, match="no reconstructor named 'nope'"):

@@ -16,6 +16,10 @@ from typing import Any
 class Registry:
     """Factories of one kind of part, by name.
 
+    Every lookup takes a *spec*: a registered name, or ``name@path`` for that part with other
+    trained weights (its ``weights_arg`` set to ``path``), such as a fresh training run set
+    beside the shipped one (``bayes_unet@runs/unet/model.pt``, ``ppo@runs/ppo/model.zip``).
+
     Args:
         kind: What the factories make, for messages (``"planner"``).
         load_builtins: Imports the modules whose decorators register the built-in parts;
@@ -53,22 +57,42 @@ class Registry:
 
         return wrap
 
-    def weights_file(self, name: str, **kwargs: Any) -> Path | None:
-        """The weights file the part ``name`` loads when built with ``kwargs``: the argument
-        registered as its ``weights_arg`` if given, else that argument's default; ``None`` for
-        a part without trained weights.
+    def resolve(self, spec: str, **kwargs: Any) -> tuple[str, dict[str, Any]]:
+        """The registered name a spec names, and ``kwargs`` with the weights file it gives.
+
+        Raises:
+            KeyError: no such name.
+            ValueError: ``name@path`` for a part without trained weights, or weights given
+                both in the spec and in ``kwargs``.
+        """
+        name, at, path = spec.partition("@")
+        self._check(name)
+        if not at:
+            return name, kwargs
+        arg = self._weights_args.get(name)
+        if arg is None or not path:
+            reason = "has no trained weights" if arg is None else "needs a path after '@'"
+            raise ValueError(f"{spec!r}: the {self.kind} {name!r} {reason}; write {name!r} or {name + '@PATH'!r}")
+        if arg in kwargs:
+            raise ValueError(f"{spec!r}: its weights are also given as {arg}={kwargs[arg]!r}; give them once")
+        return name, {**kwargs, arg: path}
+
+    def weights_file(self, spec: str, **kwargs: Any) -> Path | None:
+        """The weights file the part a spec names loads when built with ``kwargs``: the spec's
+        path or the argument registered as its ``weights_arg`` if given, else that argument's
+        default; ``None`` for a part without trained weights.
 
         Raises:
             KeyError: no such name.
         """
-        self._check(name)
+        name, kwargs = self.resolve(spec, **kwargs)
         arg = self._weights_args.get(name)
         if arg is None:
             return None
         value = kwargs.get(arg, inspect.signature(self._factories[name]).parameters[arg].default)
         return None if value in (None, inspect.Parameter.empty) else Path(value)
 
-    def code_digest(self, name: str) -> str:
+    def code_digest(self, spec: str) -> str:
         """SHA-256 over the source of the part ``name``: the module that defines its factory and
         every module of the same top-level package it imports, at module level or inside a
         function, transitively (:func:`source_digest`). The registry's own loader of the
@@ -77,7 +101,7 @@ class Registry:
         Raises:
             KeyError: no such name.
         """
-        self._check(name)
+        name, _ = self.resolve(spec)
         return source_digest(self._factories[name].__module__, skip=self._loader())
 
     def code_modules(self, name: str) -> list[str]:
@@ -93,13 +117,14 @@ class Registry:
         self._load_builtins()
         return sorted(self._factories)
 
-    def make(self, name: str, **kwargs: Any) -> Any:
-        """Build the part registered as ``name`` with ``kwargs``.
+    def make(self, spec: str, **kwargs: Any) -> Any:
+        """Build the part a spec names with ``kwargs``.
 
         Raises:
             KeyError: no such name; the message lists the registered ones.
+            ValueError: see :meth:`resolve`.
         """
-        self._check(name)
+        name, kwargs = self.resolve(spec, **kwargs)
         return self._factories[name](**kwargs)
 
     def _check(self, name: str) -> None:

@@ -46,7 +46,7 @@ from uram_sim.parallel import run_tasks
 from uram_sim.planning.planners import PLANNERS, make_planner
 from uram_sim.radio.dataset import dataset_dir, load_manifest
 from uram_sim.radio.field import CLIP_DB
-from uram_sim.recon.registry import RECONSTRUCTORS, parse_spec, reconstructor_weights_file
+from uram_sim.recon.registry import RECONSTRUCTORS, reconstructor_weights_file
 from uram_sim.recon.unet import native_bf16
 
 EPISODE_RNG_VERSION = 2  # see the store stamp in :func:`run_closed_loop`
@@ -260,7 +260,7 @@ def task_provenance(
         digests[role] = _file_sha256(path)
     code = {} if code is None else code
     for role, registry, name in (
-        ("reconstructor", RECONSTRUCTORS, parse_spec(task.reconstructor)[0]),
+        ("reconstructor", RECONSTRUCTORS, task.reconstructor),
         ("planner", PLANNERS, task.planner),
     ):
         if (role, name) not in code:

@@ -269,14 +269,16 @@ def available_planners() -> list[str]:
     return PLANNERS.available()
 
 
-def make_planner(name: str, **kwargs: Any) -> Planner:
+def make_planner(spec: str, **kwargs: Any) -> Planner:
     """A planner by name (``random``, ``greedy``, ``lawnmower``, ``cmaes``, ``mcts``, ``ppo``,
-    ``uncertainty_tour``, the field-test pair, or one registered with :func:`register_planner`).
+    ``uncertainty_tour``, the field-test pair, or one registered with :func:`register_planner`),
+    or ``ppo@path`` for the policy with other weights (``path=path``).
 
     Raises:
         KeyError: no such name; the message lists the registered ones.
+        ValueError: ``name@path`` for a planner without weights.
     """
-    return PLANNERS.make(name, **kwargs)
+    return PLANNERS.make(spec, **kwargs)
 
 
 __all__ = [

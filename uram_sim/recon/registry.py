@@ -67,24 +67,11 @@ def make_reconstructor(spec: str, **kwargs: Any) -> Reconstructor:
 
     Raises:
         KeyError: no such name; the message lists the registered ones.
+        ValueError: ``name@path`` for a reconstructor without weights.
     """
-    name, kwargs = _spec_kwargs(spec, kwargs)
-    return RECONSTRUCTORS.make(name, **kwargs)
+    return RECONSTRUCTORS.make(spec, **kwargs)
 
 
 def reconstructor_weights_file(spec: str, **kwargs: Any) -> Path | None:
     """The weights file the reconstructor a spec names loads (``None``: it has none)."""
-    name, kwargs = _spec_kwargs(spec, kwargs)
-    return RECONSTRUCTORS.weights_file(name, **kwargs)
-
-
-def _spec_kwargs(spec: str, kwargs: dict[str, Any]) -> tuple[str, dict[str, Any]]:
-    """The registered name a spec names, and ``kwargs`` with its ``model_path`` if it gives one."""
-    name, model_path = parse_spec(spec)
-    return name, ({"model_path": model_path, **kwargs} if model_path else kwargs)
-
-
-def parse_spec(spec: str) -> tuple[str, str | None]:
-    """``(name, model_path)`` of a spec: ``name`` alone, or ``name@path``."""
-    name, _, model_path = spec.partition("@")
-    return name, model_path or None
+    return RECONSTRUCTORS.weights_file(spec, **kwargs)
