@@ -201,7 +201,7 @@ def _plot(path: Path, evals: list[dict[str, Any]], progress: list[dict[str, Any]
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 3.6))
+    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 3.6), layout="constrained")  # labels clear of the other axes
     if progress:
         a.plot([r["step"] for r in progress], [r["episode_return"] for r in progress], ".", alpha=0.4)
     a.set_xlabel("environment steps")
