@@ -82,6 +82,8 @@ def test_build_resumes_and_extends(tmp_path):
     build_dataset(micro_config(tx=2), folder, show_bar=False, progress=lambda _: None)
     after = load_shard(first)
     assert after.num_tx == 2 and np.array_equal(after.gain_db[0], before[0])  # extended, not redone
+    seed = built[0]["seed"]
+    assert after.metadata["seed_by_tx"] == [seed, seed + 1000]  # each part's trace seed, not the last one's
     verify_dataset(folder)
 
 
@@ -133,3 +135,31 @@ def test_build_on_a_local_ray_instance(tmp_path):
 def test_a_build_cannot_change_the_ray_budget(capsys):
     assert main(["dataset", "build", "--name", "fixture", "--samples", "1e6"]) == 2
     assert "planned with [200000] rays" in capsys.readouterr().err
+
+
+def test_a_transmitter_inside_a_building_fails_verify_and_a_retrace_places_it_again(tmp_path):
+    from uram_sim.city.cityfile import load_city
+    from uram_sim.city.cuboids import cuboid_city
+    from uram_sim.radio.dataset import save_manifest
+
+    folder = tmp_path / "micro"
+    build_dataset(micro_config(), folder, show_bar=False, progress=lambda _: None)
+    manifest = load_manifest(folder)
+    scene, other = manifest["scenes"]
+    untouched = (folder / other["shard"]).stat().st_mtime_ns
+    # bury the first transmitter in a building's box, as the footprint-based placement could
+    # (a courtyard block's one box covers its yard)
+    inside = cuboid_city(load_city(folder / scene["city"])).boxes[0]
+    scene["transmitters"][0]["position_m"] = [*inside.center_xy_m, 1.0]
+    save_manifest(folder, manifest)
+    with pytest.raises(DatasetError, match=rf"{scene['id']}: transmitters #0 in .* --retrace {scene['id']}"):
+        verify_dataset(folder)
+    lines = []
+    build_dataset(micro_config(), folder, show_bar=False, progress=lines.append, retrace=[scene["id"]])
+    assert any("transmitters placed again" in line for line in lines)
+    verify_dataset(folder)
+    again = load_manifest(folder)["scenes"]
+    assert again[0]["transmitters"][0]["position_m"] != [*inside.center_xy_m, 1.0] and again[0]["tx_done"] == 1
+    assert (folder / other["shard"]).stat().st_mtime_ns == untouched  # only the scene named is traced again
+    with pytest.raises(DatasetError, match="retrace: micro has no scene s999"):
+        build_dataset(micro_config(), folder, show_bar=False, retrace=["s999"])

@@ -5,7 +5,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 from conftest import load_script
-from shapely.geometry import box
+from shapely.geometry import Point, box
 
 from uram_sim.city import Building, City, GridSpec, ProceduralCityConfig, generate_city
 from uram_sim.mapping.measurements import rasterize_measurements
@@ -23,7 +23,7 @@ from uram_sim.radio.field import (
 from uram_sim.radio.llvm import LLVMNotFoundError, find_llvm
 from uram_sim.radio.scanner import Measurements, ScannerConfig, SpectrumScanner, interpolate_field, sample_times
 from uram_sim.radio.sionna_backend import RadioConfig, SionnaTracer, write_mitsuba_scene
-from uram_sim.radio.transmitters import place_transmitters
+from uram_sim.radio.transmitters import place_transmitters, transmitters_inside_buildings
 
 LAMBDA_M = 299_792_458.0 / 2.4e9
 
@@ -164,6 +164,10 @@ def test_normalised_view_and_valid_cells():
     valid = valid_cells(city, GridSpec(cell_m=10.0, shape=(4, 4), layer_heights_m=(10.0, 30.0)))
     assert not valid[0, :2, :2].any() and valid[0, 2:, :].all()
     assert valid[1].all()  # 30 m is above the 25 m roof
+    raised = City("r", (0, 0, 40, 40), (Building("b", box(0, 0, 20, 20), height_m=35.0, min_height_m=20.0),))
+    valid = valid_cells(raised, GridSpec(cell_m=10.0, shape=(4, 4), layer_heights_m=(10.0, 30.0)))
+    assert valid[0].all()  # the air under a raised building (a bridge, an overhang) is open
+    assert not valid[1, :2, :2].any() and valid[1, 2:, :].all()
 
 
 def test_transmitters_are_reproducible_extendable_and_outside_buildings():
@@ -184,6 +188,24 @@ def test_transmitters_are_reproducible_extendable_and_outside_buildings():
             assert min(b.footprint.distance(Point(x, y)) for b in city.buildings) >= 3 - 1e-6
         else:
             assert len(inside) == 1 and 3 <= z - inside[0].height_m <= 5
+    assert transmitters_inside_buildings(city, [t.position_m for t in a]) == {}
+
+
+def test_no_transmitter_lands_where_a_cuboid_box_reaches_past_its_footprint():
+    # an L-shaped block whose one box fills the notch (its IoU target is met with one box):
+    # the radio mesh and the physics have a solid there, so no transmitter may stand in it
+    from shapely.geometry import Polygon
+
+    from uram_sim.city.cuboids import cuboid_city
+
+    ell = Polygon([(60, 60), (140, 60), (140, 120), (120, 120), (120, 140), (60, 140)])  # 80 × 80, a 20 × 20 notch
+    city = City("ell", (0, 0, 200, 200), (Building("ell", ell, height_m=20.0),))
+    notch = cuboid_city(city).plan_by_building()["ell"].difference(ell)
+    assert notch.area > 300  # its one box (IoU 0.94) covers the notch
+    for seed in range(20):
+        txs = place_transmitters(city, seed, (10.0, 30.0))
+        assert transmitters_inside_buildings(city, [t.position_m for t in txs]) == {}
+        assert not any(notch.buffer(2.9).contains(Point(*t.position_m[:2])) for t in txs if t.kind == "street")
 
 
 def _ramp_field():

@@ -277,6 +277,7 @@ def cmd_dataset_build(args: argparse.Namespace) -> None:
         executor=args.executor,
         splits=args.splits.split(","),
         max_scenes=args.max_scenes,
+        retrace=[v for v in (args.retrace or "").split(",") if v],
     )
     built = sum(1 for s in manifest["scenes"] if s.get("sha256") and s["tx_done"] >= s["tx_count"])
     print(
@@ -678,6 +679,11 @@ def build_parser() -> argparse.ArgumentParser:
     dbuild.add_argument("--executor", choices=("local", "ray"), default="local")
     dbuild.add_argument("--splits", default="train,rl,eval", help="which splits to build now")
     dbuild.add_argument("--max-scenes", type=int, help="stop after this many scenes")
+    dbuild.add_argument(
+        "--retrace",
+        help="scene ids (comma-separated) whose transmitters are placed again and traced again, "
+        "as `dataset verify` asks for when one sits inside a building",
+    )
     dbuild.set_defaults(func=cmd_dataset_build)
     dinfo = dataset.add_parser("info", help="counts, split and convergence of a dataset")
     dinfo.add_argument("name")

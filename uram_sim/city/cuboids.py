@@ -215,6 +215,24 @@ class CuboidCity:
         v = list(self.iou_by_building.values())
         return float(np.min(v)) if v else math.nan
 
+    def plan_by_building(self) -> dict[str, shapely.Geometry]:
+        """Each building's boxes in plan (their union) [m]: the ground the radio mesh and the
+        physics take, which reaches past the footprint where the boxes miss its shape (an
+        L-shape's notch, a courtyard)."""
+        by_building: dict[str, list[Polygon]] = {}
+        for b in self.boxes:
+            by_building.setdefault(b.building_id, []).append(b.polygon)
+        return {k: shapely.union_all(v) for k, v in by_building.items()}
+
+    def box_holding(self, point_m: Sequence[float]) -> Box | None:
+        """The box that holds the point ``(x, y, z)`` [m] (its faces included), if any."""
+        x, y, z = (float(v) for v in point_m)
+        p = shapely.Point(x, y)
+        for b in self.boxes:
+            if b.z_min_m <= z <= b.z_max_m and b.polygon.intersects(p):
+                return b
+        return None
+
 
 def boxes_iou(boxes: Sequence[Box], footprint: Polygon) -> float:
     """Plan IoU of the union of ``boxes`` against ``footprint``."""
@@ -231,3 +249,11 @@ def cuboid_city(city: City | Iterable[Building], config: CuboidConfig | None = N
         boxes.extend(bb)
         scores[b.id] = boxes_iou(bb, b.footprint)
     return CuboidCity(tuple(boxes), scores)
+
+
+def ground_taken(city: City, cuboids: CuboidCity | None = None) -> list[shapely.Geometry]:
+    """Per building of ``city``, the ground it takes in plan [m]: its footprint and its cuboid
+    boxes (``cuboids``, by default the default approximation), which the radio mesh and the
+    physics are built from and which can reach past the footprint."""
+    plans = (cuboids or cuboid_city(city)).plan_by_building()
+    return [b.footprint.union(plans[b.id]) if b.id in plans else b.footprint for b in city.buildings]

@@ -30,6 +30,7 @@ from shapely.geometry import Point, box
 from tqdm import tqdm
 
 from uram_sim.city.cityfile import load_city, save_city
+from uram_sim.city.cuboids import ground_taken
 from uram_sim.city.grid import GridSpec
 from uram_sim.city.model import City
 from uram_sim.city.procedural import ProceduralCityConfig, generate_city
@@ -39,7 +40,7 @@ from uram_sim.fileio import atomic_write_text
 from uram_sim.parallel import run_tasks
 from uram_sim.radio.field import FieldFileError, SceneFields, _grid_doc, grid_from_doc, load_shard, save_shard
 from uram_sim.radio.sionna_backend import RadioConfig, SionnaTracer
-from uram_sim.radio.transmitters import TransmitterConfig, place_transmitters
+from uram_sim.radio.transmitters import TransmitterConfig, place_transmitters, transmitters_inside_buildings
 
 MANIFEST_FORMAT = "uram-sim.dataset"
 MANIFEST_VERSION = 1
@@ -162,12 +163,12 @@ def start_position(
     city: City, seed: int, altitude_m: float = 20.0, clearance_m: float = 5.0, edge_m: float = 20.0
 ) -> tuple[float, float, float]:
     """A free start at ``altitude_m`` above open ground: at least ``clearance_m`` from every
-    footprint (so the first depth frame sees the street around the drone, not one roof) and
-    ``edge_m`` inside the scene."""
+    building, its footprint and its cuboid boxes (so the first depth frame sees the street
+    around the drone, not one roof), and ``edge_m`` inside the scene."""
     rng = np.random.default_rng(np.random.SeedSequence([seed, 0x57A7]))
     x0, y0, x1, y1 = city.extent_m
     region = box(x0 + edge_m, y0 + edge_m, x1 - edge_m, y1 - edge_m)
-    near = [b.footprint.buffer(clearance_m) for b in city.buildings]
+    near = [g.buffer(clearance_m) for g in ground_taken(city)]
     for _ in range(10_000):
         p = Point(rng.uniform(region.bounds[0], region.bounds[2]), rng.uniform(region.bounds[1], region.bounds[3]))
         if not any(f.contains(p) for f in near):
@@ -326,7 +327,11 @@ def build_scene_shard(
         if have is None
         else {k: have.convergence.get(k, []) + v for k, v in result.convergence.items()}
     )
-    meta = result.metadata | {"city": scene["name"], "source": scene["source"]}
+    # the trace's seed per transmitter: an extended shard's parts were traced with other seeds,
+    # and the trace's own metadata holds only the latest part's (None: a shard from before)
+    earlier = have.metadata.get("seed_by_tx", [None] * done) if have is not None else []
+    seeds = [*earlier, *[int(result.metadata["seed"])] * todo]
+    meta = result.metadata | {"city": scene["name"], "source": scene["source"], "seed_by_tx": seeds}
     fields = SceneFields(scene["id"], grid, gain, positions, kinds, conv, meta)
     shard = f"fields/{scene['id']}.npz"
     sha = save_shard(fields, root / shard)
@@ -365,6 +370,7 @@ def build_dataset(
     max_scenes: int | None = None,
     progress: Callable[[str], None] = tqdm.write,
     show_bar: bool = True,
+    retrace: Iterable[str] = (),
 ) -> dict[str, Any]:
     """Plan (if new) and build a dataset, resuming a partial one.
 
@@ -378,6 +384,9 @@ def build_dataset(
         max_scenes: Stop after this many shards (for incremental builds).
         progress: Where progress lines go.
         show_bar: Show a progress bar with the ETA (on stderr).
+        retrace: Scenes (ids) whose transmitters are placed again from their scene seed, as
+            :func:`place_transmitters` places them now, and traced again, whatever their split
+            (what :func:`verify_dataset` asks for when a transmitter sits inside a building).
 
     Returns:
         The manifest.
@@ -399,6 +408,11 @@ def build_dataset(
     else:
         manifest = plan_dataset(cfg, folder, progress)
         save_manifest(folder, manifest)
+    retrace = tuple(retrace)
+    if retrace:
+        _replace_transmitters(manifest, folder, retrace, progress)
+        save_manifest(folder, manifest)  # the old shard stays until the new one replaces it
+        splits = tuple(dict.fromkeys(splits + tuple(s["split"] for s in manifest["scenes"] if s["id"] in retrace)))
     pending = _pending(manifest, folder, splits)[:max_scenes]
     by_id = {s["id"]: s for s in manifest["scenes"]}
     radio_doc = manifest["config"]["radio"]
@@ -435,6 +449,28 @@ def build_dataset(
     return manifest
 
 
+def _replace_transmitters(
+    manifest: dict[str, Any], folder: Path, scene_ids: tuple[str, ...], progress: Callable[[str], None]
+) -> None:
+    """Place the transmitters of ``scene_ids`` again and mark their fields as not traced."""
+    by_id = {s["id"]: s for s in manifest["scenes"]}
+    unknown = sorted(set(scene_ids) - set(by_id))
+    if unknown:
+        raise DatasetError(
+            f"retrace: {manifest['name']} has no scene {', '.join(unknown)}; see `uram-sim dataset info`"
+        )
+    heights = tuple(manifest["grid"]["layer_heights_m"])
+    for sid in scene_ids:
+        scene = by_id[sid]
+        city = load_city(folder / scene["city"])
+        before = [t["position_m"] for t in scene["transmitters"]]
+        txs = place_transmitters(city, scene["seed"], heights, TransmitterConfig(count=len(before)))
+        scene["transmitters"] = [{"position_m": list(t.position_m), "kind": t.kind} for t in txs]
+        moved = sum(1 for a, t in zip(before, txs, strict=True) if list(a) != list(t.position_m))
+        scene.update(sha256=None, tx_done=0, convergence={})
+        progress(f"{sid} ({scene['split']}): transmitters placed again ({moved} of {len(txs)} moved); tracing it again")
+
+
 def card_extra(folder: Path) -> str:
     """The measured sections a dataset folder keeps beside its card (``experiments.md``)."""
     path = folder / "experiments.md"
@@ -469,7 +505,7 @@ def verify_dataset(folder: str | os.PathLike[str], require_complete: bool = True
             fields = load_shard(root / s["shard"], s["sha256"])
         except FieldFileError as err:
             raise DatasetError(f"scene {s['id']}: {err}") from None
-        load_city(root / s["city"])
+        city = load_city(root / s["city"])
         if fields.gain_db.shape != (s["tx_done"], *shape):
             raise DatasetError(
                 f"scene {s['id']}: fields have shape {fields.gain_db.shape}, expected {(s['tx_done'], *shape)}"
@@ -479,6 +515,14 @@ def verify_dataset(folder: str | os.PathLike[str], require_complete: bool = True
         g = fields.gain_db
         if np.isnan(g).any():
             raise DatasetError(f"scene {s['id']}: NaN in the path gain")
+        inside = transmitters_inside_buildings(city, [t["position_m"] for t in s["transmitters"][: s["tx_done"]]])
+        if inside:
+            which = ", ".join(f"#{k} in {b}" for k, b in inside.items())
+            raise DatasetError(
+                f"scene {s['id']}: transmitters {which} sit inside a building's cuboid boxes, so their "
+                f"fields were traced from within a closed box; place them again and trace the scene "
+                f"with `uram-sim dataset build --name {manifest['name']} --retrace {s['id']}`"
+            )
         finite = g[np.isfinite(g)]
         if finite.size == 0 or finite.max() > 0.0 or finite.min() < -320.0:
             raise DatasetError(f"scene {s['id']}: path gain outside [-320, 0] dB")

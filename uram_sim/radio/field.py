@@ -86,12 +86,17 @@ def denormalize_to_gain_db(normalized: np.ndarray) -> np.ndarray:
 
 
 def valid_cells(city: City, grid: GridSpec) -> np.ndarray:
-    """``(layers, H, W)``: cell centre at each layer height lies outside the cuboid buildings."""
+    """``(layers, H, W)``: cell centre at each layer height lies outside the cuboid buildings
+    (a raised building, ``min_height_m`` above the ground, leaves the layers under it open)."""
     from uram_sim.city.cuboids import cuboid_city
 
-    raster = rasterize_city(cuboid_city(city).boxes, grid, supersample=1)  # the centre only
-    heights = np.asarray(grid.layer_heights_m, dtype=np.float32)[:, None, None]
-    return ~(raster.mask[None] & (raster.height_m[None] >= heights))
+    boxes = cuboid_city(city).boxes
+    out = np.ones((len(grid.layer_heights_m), *grid.shape), bool)
+    for k, h in enumerate(grid.layer_heights_m):
+        spanning = [b for b in boxes if b.z_min_m <= h <= b.z_max_m]
+        if spanning:
+            out[k] = ~rasterize_city(spanning, grid, supersample=1).mask  # the centre only
+    return out
 
 
 @dataclass(frozen=True)

@@ -2,20 +2,23 @@
 
 The candidates mix rooftop-mounted transmitters (a 3 m mast on a roof, at least 2 m from
 the roof edge) and street-level ones (2–6 m above the ground, at least 3 m from every
-building). The k-th candidate is rooftop when ``k % 5`` is 1 or 3, so every prefix of the
-list keeps the same mix (2 in 5 rooftop): a build that computes the first N candidates
-is extended, not redone, by a later build with more. No transmitter is within 1 m of a
+building). A building here is its footprint together with its cuboid boxes, which the ray
+tracer and the physics are built from. The k-th candidate is rooftop when ``k % 5`` is 1
+or 3, so every prefix of the list keeps the same mix (2 in 5 rooftop): a build that
+computes the first N candidates is extended, not redone, by a later build with more. No transmitter is within 1 m of a
 reconstruction layer (a slice at the transmitter's own height is poorly sampled).
 """
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 import shapely
 from shapely.geometry import Point, box
 
+from uram_sim.city.cuboids import cuboid_city, ground_taken
 from uram_sim.city.model import City
 
 CANDIDATES_PER_SCENE = 25
@@ -72,12 +75,18 @@ def place_transmitters(
     x0, y0, x1, y1 = city.extent_m
     m = cfg.edge_margin_m
     inner = box(x0 + m, y0 + m, x1 - m, y1 - m)
-    footprints = [b.footprint for b in city.buildings]
-    blocked = shapely.union_all([f.buffer(cfg.street_clearance_m) for f in footprints]) if footprints else None
+    # the buildings as the radio mesh and the physics have them: their cuboid boxes, which can
+    # reach past a footprint (a courtyard block's one box fills the yard), and the footprints
+    cuboids = cuboid_city(city)
+    boxes = cuboids.plan_by_building()
+    taken = ground_taken(city, cuboids)
+    blocked = shapely.union_all([f.buffer(cfg.street_clearance_m) for f in taken]) if taken else None
     streets = inner.difference(blocked) if blocked is not None else inner
     roofs = []
     for b in city.buildings:
-        core = b.footprint.buffer(-cfg.roof_margin_m).intersection(inner)
+        if b.id not in boxes:
+            continue
+        core = boxes[b.id].buffer(-cfg.roof_margin_m).intersection(inner)
         if core.area > 4.0:
             roofs.append((core, b.height_m))
     weights = np.array([r[0].area for r in roofs], dtype=float)
@@ -95,7 +104,11 @@ def place_transmitters(
                 raise RuntimeError(f"city {city.name!r}: no free street area for a street-level transmitter")
             bx0, by0, bx1, by1 = region.bounds
             x, y = float(rng.uniform(bx0, bx1)), float(rng.uniform(by0, by1))
-            if region.contains(Point(x, y)) and all(abs(z - h) >= cfg.layer_clearance_m for h in layer_heights_m):
+            if (
+                region.contains(Point(x, y))
+                and all(abs(z - h) >= cfg.layer_clearance_m for h in layer_heights_m)
+                and cuboids.box_holding((x, y, z)) is None  # a taller neighbour's box can reach over a roof
+            ):
                 out.append(Transmitter((round(x, 3), round(y, 3), round(z, 3)), "rooftop" if want_roof else "street"))
                 break
         else:
@@ -103,4 +116,16 @@ def place_transmitters(
                 f"city {city.name!r}: could not place transmitter #{k} ({'rooftop' if want_roof else 'street'})"
             )
         k += 1
+    return out
+
+
+def transmitters_inside_buildings(city: City, positions_m: Iterable[Sequence[float]]) -> dict[int, str]:
+    """The transmitters (by index) that sit inside a building's cuboid boxes, with the
+    building's id: the ray tracer would trace them from within a closed box."""
+    cub = cuboid_city(city)
+    out = {}
+    for k, p in enumerate(positions_m):
+        holder = cub.box_holding(p)
+        if holder is not None:
+            out[k] = holder.building_id
     return out
