@@ -145,6 +145,29 @@ def test_a_step_with_no_valid_candidate_ends_the_episode_where_it_is():
     env.reset(seed=4)
     here = env.position_m
     env.candidates = Candidates(np.tile(here, (16, 1)), np.zeros(16, bool))  # nowhere known to be safe
+    with pytest.raises(ValueError, match=r"action 16 is not a candidate's index; pick one in 0\.\.15"):
+        env.step(16)
+    with pytest.raises(ValueError, match="action -1"):
+        env.step(-1)  # not the last candidate, as numpy's indexing would have it
     _, reward, term, _, info = env.step(0)
-    assert term and info["stuck"] and reward == 0.0 and info["distance_m"] == 0.0
+    # the terminal term on what is left unknown, as at the end of the budget: stopping never pays
+    assert term and info["stuck"] and reward == pytest.approx(-env.sigma / env.sigma0) and reward < 0
+    assert info["distance_m"] == 0.0
     assert np.allclose(env.position_m, here)
+
+
+def test_an_episode_that_ends_stuck_with_budget_left_is_charged_the_terminal_term(monkeypatch):
+    from uram_sim.planning.prm import Candidates
+
+    env = RadioMappingEnv(_config())
+    env.reset(seed=4)
+    action = int(np.flatnonzero(env.candidates.valid)[0])
+    m = len(env.candidates.valid)
+
+    def nowhere_safe() -> None:  # the PRM finds no safe candidate after this step
+        env.candidates = Candidates(np.tile(env.position_m, (m, 1)), np.zeros(m, bool))
+
+    monkeypatch.setattr(env, "_new_candidates", nowhere_safe)
+    _, reward, term, _, info = env.step(action)
+    assert term and info["stuck"] and env.budget_left_m > 0
+    assert reward == pytest.approx(-env.config.reward_beta * env.sigma / env.sigma0)

@@ -140,8 +140,10 @@ class RadioMappingEnv(gym.Env):
     ## Rewards
 
     With Σ_k the summed uncertainty over valid cells after step k: ``α · (Σ_{k−1} − Σ_k) /
-    Σ_{k−1}`` while budget remains, and ``−β · Σ_k / Σ_0`` at the step that exhausts it
-    (paper Eq. reward). A crash gives ``−crash_penalty`` and ends the episode.
+    Σ_{k−1}`` while budget remains, and ``−β · Σ_k / Σ_0`` at the step that ends the
+    episode, by exhausting the budget or by leaving no valid candidate (paper Eq. reward; so
+    ending stuck early never pays). A crash gives ``−crash_penalty`` and ends the episode.
+    An action outside ``0..m−1`` raises ``ValueError``.
 
     ## Episode End
 
@@ -273,8 +275,12 @@ class RadioMappingEnv(gym.Env):
 
     def step(self, action: int) -> tuple[dict, float, bool, bool, dict]:
         a = int(action)
+        if not 0 <= a < len(self.candidates.valid):
+            raise ValueError(
+                f"action {action!r} is not a candidate's index; pick one in 0..{len(self.candidates.valid) - 1}"
+            )
         if not self.candidates.valid.any():  # nowhere known to be safe to go: the episode ends here
-            return self._observation, 0.0, True, False, self._info(stuck=True)
+            return self._observation, self._final_reward(), True, False, self._info(stuck=True)
         if not self.candidates.valid[a]:
             return self._observation, -self.config.invalid_action_penalty, False, False, self._info(invalid_action=True)
         sim = self._sim
@@ -315,15 +321,21 @@ class RadioMappingEnv(gym.Env):
             self.crashed = True
             return self._observe(), -self.config.crash_penalty, True, False, self._info(crash_with=crash_with)
         exhausted = self.budget_left_m == 0.0
-        if exhausted:
-            reward = -self.config.reward_beta * self.sigma / max(self.sigma0, 1e-12)
-        else:
-            reward = self.config.reward_alpha * (prev - self.sigma) / max(prev, 1e-12)
         t5 = time.perf_counter()
         self._new_candidates()
         self.timings["prm"] += time.perf_counter() - t5
-        stuck = not self.candidates.valid.any()
+        stuck = not exhausted and not self.candidates.valid.any()
+        if exhausted or stuck:
+            reward = self._final_reward()
+        else:
+            reward = self.config.reward_alpha * (prev - self.sigma) / max(prev, 1e-12)
         return self._observe(), float(reward), bool(exhausted or stuck), False, self._info(stuck=stuck)
+
+    def _final_reward(self) -> float:
+        """The paper's terminal term, −β·Σ_K (here relative to Σ_0), on every ending but a crash:
+        an episode that ends stuck (no safe candidate) with budget left is charged for what it
+        left unknown, as one that spent its budget is, so ending early never pays."""
+        return -self.config.reward_beta * self.sigma / max(self.sigma0, 1e-12)
 
     @property
     def position_m(self) -> np.ndarray:
