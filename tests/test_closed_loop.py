@@ -103,6 +103,29 @@ def test_closed_loop_writes_the_reports_and_resumes(tmp_path, monkeypatch):
         run_closed_loop(cfg, progress=False)
 
 
+def test_a_stored_episode_counts_only_for_the_same_scene_transmitter_seed_and_fields(tmp_path, monkeypatch):
+    import uram_sim.bench.closed_loop as closed_loop
+
+    cfg = _bench(tmp_path, budgets_km=(0.1,), planners=("random",))
+    run_closed_loop(cfg, progress=False)
+    store = Path(cfg.out_dir) / "episodes.jsonl"
+    assert len(store.read_text().splitlines()) == 2
+    listed = closed_loop.episode_list
+
+    def changed(key, value):  # the first episode id now names another episode, or rebuilt fields
+        def episodes(c):
+            eps = listed(c)
+            return [eps[0] | {key: value}, *eps[1:]]
+
+        return episodes
+
+    for key, value in (("truth_sha256", "0" * 64), ("seed", 12345), ("tx", 1)):
+        monkeypatch.setattr(closed_loop, "episode_list", changed(key, value))
+        before = len(store.read_text().splitlines())
+        run_closed_loop(cfg, progress=False)
+        assert len(store.read_text().splitlines()) == before + 1, key  # that one episode is flown again
+
+
 def test_closed_loop_in_a_process_pool_matches_one_process(tmp_path):
     one = run_closed_loop(_bench(tmp_path / "a", budgets_km=(0.1,), planners=("greedy",)), progress=False)
     two = run_closed_loop(_bench(tmp_path / "b", budgets_km=(0.1,), planners=("greedy",), workers=2), progress=False)
@@ -114,6 +137,9 @@ def test_closed_loop_rejects_bad_settings(tmp_path):
         _bench(tmp_path, planners=())
     with pytest.raises(ValueError, match="budgets_km must be positive"):
         _bench(tmp_path, budgets_km=(0.0,))
+    for name in ("scenes", "tx_per_scene"):
+        with pytest.raises(ValueError, match=f"{name} is 0; give at least 1, or leave it out for all"):
+            _bench(tmp_path, **{name: 0})
     with pytest.raises(ValueError, match="damaged"):
         store = tmp_path / "s.jsonl"
         store.write_text('{"a": 1}\nnot json\n{"b": 2}\n')
@@ -204,8 +230,10 @@ def test_retrained_weights_fly_again_only_the_episodes_that_loaded_them(tmp_path
     summary = run_closed_loop(cfg, progress=False)
     assert summary["episodes"] == 4 and {c["reconstructor"] for c in summary["cells"]} == {spec, "idw"}
     rows = {r["reconstructor"]: r for r in EpisodeStore(Path(cfg.out_dir) / "episodes.jsonl").rows()}
-    code = {"reconstructor_code", "planner_code"}
-    assert set(rows[spec]["provenance"]) == {"reconstructor"} | code and set(rows["idw"]["provenance"]) == code
+    every_row = {"episode", "reconstructor_code", "planner_code"}
+    assert (
+        set(rows[spec]["provenance"]) == {"reconstructor"} | every_row and set(rows["idw"]["provenance"]) == every_row
+    )
     assert run_closed_loop(cfg, progress=False)["episodes"] == 4 and _lines(cfg) == 4  # the same weights resume
     before = {c["reconstructor"]: c["rmse_avg"] for c in summary["cells"]}
     _tiny_unet(tmp_path, epochs=2)  # other weights at the same path (it resumes to epoch 2)

@@ -112,6 +112,10 @@ class ClosedLoopConfig:
                 raise ValueError(f"{name} is empty; name at least one")
         if any(not b > 0 for b in self.budgets_km):
             raise ValueError(f"budgets_km must be positive, got {self.budgets_km}")
+        for name in ("scenes", "tx_per_scene"):
+            value = getattr(self, name)
+            if value is not None and value < 1:
+                raise ValueError(f"{name} is {value}; give at least 1, or leave it out for all")
 
 
 @dataclass(frozen=True)
@@ -123,6 +127,9 @@ class Task:
     planner: str
     reconstructor: str
     budget_km: float
+    scene: str
+    tx: int
+    truth_sha256: str  # of the scene's shard: its fields are what the episode is scored against
 
     @property
     def key(self) -> str:
@@ -130,13 +137,14 @@ class Task:
 
 
 def episode_list(cfg: ClosedLoopConfig) -> list[dict[str, Any]]:
-    """The manifest's closed-loop episodes on built evaluation scenes, limited as configured."""
+    """The manifest's closed-loop episodes on built evaluation scenes, limited as configured;
+    each with its scene's shard checksum (``truth_sha256``)."""
     manifest = load_manifest(dataset_dir(cfg.dataset))
-    built = {s["id"] for s in manifest["scenes"] if s["split"] == "eval" and s.get("sha256")}
+    built = {s["id"]: s["sha256"] for s in manifest["scenes"] if s["split"] == "eval" and s.get("sha256")}
     by_scene: dict[str, list[dict[str, Any]]] = defaultdict(list)
     for ep in manifest["episodes"]:
         if ep["scene"] in built:
-            by_scene[ep["scene"]].append(ep)
+            by_scene[ep["scene"]].append(ep | {"truth_sha256": built[ep["scene"]]})
     if not by_scene:
         raise ValueError(
             f"dataset {cfg.dataset!r} has no built evaluation scene; build it with "
@@ -150,7 +158,7 @@ def plan_tasks(cfg: ClosedLoopConfig) -> list[Task]:
     """Every (episode, planner, reconstructor, budget) the configuration asks for."""
     episodes = episode_list(cfg)
     return [
-        Task(ep["id"], int(ep["seed"]), planner, recon, float(budget))
+        Task(ep["id"], int(ep["seed"]), planner, recon, float(budget), ep["scene"], int(ep["tx"]), ep["truth_sha256"])
         for budget in cfg.budgets_km
         for recon in cfg.reconstructors
         for planner in cfg.planners
@@ -237,8 +245,11 @@ def task_provenance(
     """What an episode of ``task`` ran: by role, the SHA-256 of the trained weights it loads
     (``reconstructor``, ``planner``; a part without weights has no entry) and of the source
     code of its parts (``reconstructor_code``, ``planner_code``: :meth:`Registry.code_digest
-    <uram_sim.registry.Registry.code_digest>`). Each row of the store keeps these, so a
-    retrained agent, or a change to an agent's code, invalidates only the episodes it took part in.
+    <uram_sim.registry.Registry.code_digest>`), and which episode it was (``episode``: scene,
+    transmitter, seed and the checksum of the scene's fields, since a manifest's episode ids
+    are numbered in order and name other episodes when the dataset changes). Each row of the
+    store keeps these, so a retrained agent, a change to an agent's code or a rebuilt scene
+    invalidates only the episodes it took part in.
 
     ``code`` keeps the code digests by (role, name) across the tasks of one run, which share a
     handful of parts.
@@ -250,7 +261,7 @@ def task_provenance(
         "reconstructor": reconstructor_weights_file(task.reconstructor, **env.reconstructor_kwargs),
         "planner": PLANNERS.weights_file(task.planner, **planner_kwargs),
     }
-    digests = {}
+    digests = {"episode": f"{task.scene} tx {task.tx} seed {task.seed} fields {task.truth_sha256}"}
     for role, path in files.items():
         if path is None:
             continue
@@ -301,7 +312,7 @@ def _store_rows(
     rows: list[dict[str, Any]], provenance: dict[str, dict[str, str]]
 ) -> tuple[dict[str, dict[str, Any]], int]:
     """The store's rows still valid for this run's tasks, by key (the last one flown wins),
-    and how many were flown with other weights or code than the tasks run now. A row from
+    and how many were flown with other weights, code or fields than the tasks run now. A row from
     before rows carried their provenance (session 14) counts as flown with other code."""
     valid: dict[str, dict[str, Any]] = {}
     stale = set()
@@ -348,7 +359,9 @@ def run_closed_loop(cfg: ClosedLoopConfig, progress: bool = True) -> dict[str, A
     valid, stale = _store_rows(stored, provenance)
     pending = [t for t in tasks if t.key not in valid]
     if stale and progress:
-        print(f"closed loop: {stale} episodes in {out}/ were flown with other weights or code; flying them again")
+        print(
+            f"closed loop: {stale} episodes in {out}/ were flown with other weights, code or fields; flying them again"
+        )
     doc = asdict(cfg) | {"env": asdict(env), "stamp": stamp}
     atomic_write_text(out / "config.json", json.dumps(doc, indent=1, default=str) + "\n")
     bar = tqdm(total=len(tasks), initial=len(tasks) - len(pending), desc="closed loop", disable=not progress)
