@@ -1,5 +1,7 @@
 """The transformer actor–critic: equivariance, masking, and a PPO smoke run."""
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -110,6 +112,17 @@ def test_train_policy_writes_the_agent_and_resumes(tmp_path):
     rows_before = len((out / "eval.csv").read_text().splitlines())
     train_policy(replace_steps(cfg, 32))
     assert len((out / "eval.csv").read_text().splitlines()) > rows_before
+    assert "earlier" not in json.loads((out / "train_config.json").read_text())  # the same run, continued
+    # resumed under other settings (fine-tuning): they apply, and the earlier ones are kept
+    from dataclasses import replace
+
+    from stable_baselines3 import PPO
+
+    train_policy(replace(cfg, total_steps=48, learning_rate=1e-5, env=replace(env, budget_km=0.12)))
+    assert PPO.load(out / "checkpoint.zip", device="cpu").learning_rate == 1e-5
+    doc = json.loads((out / "train_config.json").read_text())
+    assert doc["learning_rate"] == 1e-5 and doc["env"]["budget_km"] == 0.12
+    assert [(e["learning_rate"], e["env"]["budget_km"]) for e in doc["earlier"]] == [(3e-4, 0.1)]
 
 
 def replace_steps(cfg, steps):

@@ -140,8 +140,15 @@ def train_policy(cfg: PPOConfig, resume: bool = True) -> dict[str, Any]:
         "verbose": 1,  # a table per rollout: the training's progress
     }
     resumed = resume and ckpt.is_file()
-    model = PPO.load(ckpt, env=venv, device="cpu") if resumed else PPO(CandidatePolicy, venv, **ppo_kwargs)
-    atomic_write_text(out / "train_config.json", json.dumps(asdict(cfg), indent=1, default=str) + "\n")
+    if resumed:
+        # the checkpoint's weights, optimiser state and step count under this run's settings:
+        # without the overrides PPO.load brings back the saved hyperparameters, and a resumed
+        # run with another learning rate or rollout length would ignore them
+        settings = {k: v for k, v in ppo_kwargs.items() if k not in ("seed", "device", "verbose")}
+        model = PPO.load(ckpt, env=venv, device="cpu", custom_objects=settings)
+    else:
+        model = PPO(CandidatePolicy, venv, **ppo_kwargs)
+    write_train_config(out / "train_config.json", asdict(cfg), resumed)
     # a resumed run keeps the logs up to its checkpoint; a fresh one starts them again
     evals = [r for r in _read_csv(out / "eval.csv") if resumed and r["step"] <= model.num_timesteps]
     progress = [r for r in _read_csv(out / "progress.csv") if resumed and r["step"] <= model.num_timesteps]
@@ -173,6 +180,23 @@ def train_policy(cfg: PPOConfig, resume: bool = True) -> dict[str, Any]:
     _save(model, out, evals, progress, final=True)
     venv.close()
     return evals[-1]
+
+
+def write_train_config(path: Path, doc: dict[str, Any], resumed: bool) -> None:
+    """Write the run's settings to ``path``. A run resumed under other settings than the
+    checkpoint's (fine-tuning at another budget, say) keeps the earlier ones under ``earlier``,
+    oldest first, so the file still tells every setting the weights were trained under."""
+    doc = json.loads(json.dumps(doc, default=str))
+    earlier: list[dict[str, Any]] = []
+    if resumed and path.is_file():
+        before = json.loads(path.read_text(encoding="utf-8"))
+        earlier = before.pop("earlier", [])
+        unchanged = ("total_steps", "out_dir")  # how far a run goes and where it is written
+        changed = sorted(k for k in before.keys() | doc.keys() if k not in unchanged and before.get(k) != doc.get(k))
+        if changed:
+            print(f"train policy: resuming {path.parent}/ with other {', '.join(changed)} than its checkpoint's")
+            earlier.append(before)
+    atomic_write_text(path, json.dumps(doc | ({"earlier": earlier} if earlier else {}), indent=1) + "\n")
 
 
 def _save(

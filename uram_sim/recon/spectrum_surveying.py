@@ -28,7 +28,7 @@ from torch import nn
 from uram_sim.recon.belief import HEIGHT_SCALE_M, Belief, Observation
 from uram_sim.recon.masks import log_uniform
 from uram_sim.recon.registry import register_reconstructor
-from uram_sim.recon.storage import save_torch
+from uram_sim.recon.storage import load_training_checkpoint, save_torch, training_checkpoint
 
 DEFAULT_MODEL = Path(__file__).resolve().parents[2] / "agents" / "spectrum_surveying" / "model.pt"
 SAMPLINGS = ("curriculum", "per_batch")
@@ -253,12 +253,7 @@ def train_spectrum_surveying(
     ckpt_path = Path(out_dir) / "checkpoint.pt" if out_dir is not None else None
     log: list[dict[str, float]] = []
     if ckpt_path is not None and resume and ckpt_path.is_file():
-        ckpt = torch.load(ckpt_path, weights_only=False)
-        if ckpt["settings"] != settings:
-            raise ValueError(
-                f"{ckpt_path} was written with other settings ({ckpt['settings']}, now {settings}); "
-                "restart training (--restart) or use another --out-dir"
-            )
+        ckpt = load_training_checkpoint(ckpt_path, settings)
         net.load_state_dict(ckpt["model"])
         opt.load_state_dict(ckpt["optimizer"])
         rng, log = ckpt["rng"], ckpt["log"]
@@ -311,13 +306,7 @@ def train_spectrum_surveying(
                 ckpt_path.parent.mkdir(parents=True, exist_ok=True)
                 write_training_log(ckpt_path.parent, log)
                 save_torch(
-                    {
-                        "model": net.state_dict(),
-                        "optimizer": opt.state_dict(),
-                        "rng": rng,
-                        "log": log,
-                        "settings": settings,
-                    },
+                    training_checkpoint(settings, model=net.state_dict(), optimizer=opt.state_dict(), rng=rng, log=log),
                     ckpt_path,
                 )
             if progress:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import os
+import warnings
 from typing import Any
 
 import torch
@@ -16,3 +17,29 @@ def save_torch(record: Any, path: str | os.PathLike[str]) -> None:
     buffer = io.BytesIO()
     torch.save(record, buffer)
     atomic_write_bytes(path, buffer.getvalue())
+
+
+def training_checkpoint(settings: dict[str, Any], **state: Any) -> dict[str, Any]:
+    """A checkpoint of a training run: its ``state`` (weights, optimiser, epoch, NumPy
+    generator, ...), the ``settings`` it may only be resumed with, and torch's global random
+    state, which the networks' training-time dropout draws from."""
+    return {"settings": settings, "torch_rng": torch.get_rng_state(), **state}
+
+
+def load_training_checkpoint(path: str | os.PathLike[str], settings: dict[str, Any]) -> dict[str, Any]:
+    """The checkpoint :func:`training_checkpoint` wrote to ``path``, with torch's random state
+    restored, so a resumed run draws what an uninterrupted one would. Raises if it was written
+    with other ``settings``: resuming under them would mix two runs in one set of weights."""
+    ckpt = torch.load(path, weights_only=False, map_location="cpu")
+    stored = ckpt.get("settings")
+    if stored is None:
+        warnings.warn(f"{path} predates the settings record; resuming it unchecked", stacklevel=2)
+    elif stored != settings:
+        changed = sorted(k for k in stored.keys() | settings.keys() if stored.get(k) != settings.get(k))
+        detail = "; ".join(f"{k}: {stored.get(k)!r} then, {settings.get(k)!r} now" for k in changed)
+        raise ValueError(
+            f"{path} was written with other settings ({detail}); restart training (--restart) or use another --out-dir"
+        )
+    if "torch_rng" in ckpt:
+        torch.set_rng_state(ckpt["torch_rng"])
+    return ckpt

@@ -43,7 +43,7 @@ from uram_sim.recon.masks import (
     scanner_readings,
     trajectory_radio_mask,
 )
-from uram_sim.recon.storage import save_torch
+from uram_sim.recon.storage import load_training_checkpoint, save_torch, training_checkpoint
 from uram_sim.recon.unet import BayesianUNet, UNetConfig, gaussian_nll
 from uram_sim.training_log import write_training_log
 
@@ -353,8 +353,9 @@ def train_bayes_unet(
     total_steps = cfg.epochs * steps_per_epoch
     start_epoch, rng = 0, np.random.default_rng(cfg.seed)
     ckpt_path = out / "checkpoint.pt"
+    settings = _resume_settings(cfg, len(maps.target))
     if resume and ckpt_path.is_file():
-        ckpt = torch.load(ckpt_path, weights_only=False)
+        ckpt = load_training_checkpoint(ckpt_path, settings)
         model.load_state_dict(ckpt["model"])
         opt.load_state_dict(ckpt["optimizer"])
         start_epoch, rng = ckpt["epoch"], ckpt["rng"]
@@ -394,13 +395,14 @@ def train_bayes_unet(
         rows.append(row)
         write_training_log(out, rows)
         save_torch(
-            {
-                "model": model.state_dict(),
-                "optimizer": opt.state_dict(),
-                "epoch": epoch + 1,
-                "rng": rng,
-                "config": _config_doc(cfg),
-            },
+            training_checkpoint(
+                settings,
+                model=model.state_dict(),
+                optimizer=opt.state_dict(),
+                epoch=epoch + 1,
+                rng=rng,
+                config=_config_doc(cfg),
+            ),
             ckpt_path,
         )
     eta, stats = calibrate_eta(model, val if len(val.target) else train, cfg, grid)
@@ -464,6 +466,15 @@ def _validate(model: BayesianUNet, val: MapSet, cfg: TrainConfig, grid: Any) -> 
 
 def _config_doc(cfg: TrainConfig) -> dict[str, Any]:
     return asdict(cfg)
+
+
+def _resume_settings(cfg: TrainConfig, maps: int) -> dict[str, Any]:
+    """What a checkpoint may only be resumed under: every setting that shapes the run, and the
+    number of maps, which changes the split when a dataset grows. Not where it is written, on
+    how many threads, or for how many epochs: more epochs extend a finished run (its cosine
+    schedule and curriculum stretched from the checkpoint's step on)."""
+    ignored = ("out_dir", "threads", "epochs")
+    return {k: v for k, v in _config_doc(cfg).items() if k not in ignored} | {"maps": maps}
 
 
 def train_config_from_doc(doc: dict[str, Any]) -> TrainConfig:
