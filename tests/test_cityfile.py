@@ -59,6 +59,10 @@ def test_empty_footprint_names_the_building(tmp_path, three_building_city):
     doc["buildings"][0]["footprint"] = [[0, 0], [1, 1], [2, 2]]  # three collinear corners
     with pytest.raises(CityError, match=r"building 'a'"):
         load_city(_write(tmp_path, doc))
+    doc = city_to_dict(three_building_city)
+    doc["buildings"][0]["holes"] = [[[1, 1], [2, 2]]]
+    with pytest.raises(CityError, match=r"building 'a': hole 0 has 2 corners; a hole needs at least three"):
+        load_city(_write(tmp_path, doc))
 
 
 def test_bad_heights_and_duplicate_ids_are_refused(tmp_path, three_building_city):

@@ -196,3 +196,23 @@ def test_real_helsinki_extract_matches_the_file(helsinki_pbf):
     assert summary.buildings == len(city.buildings) > 400
     w, h = city.size_m
     assert 950 < w < 1050 and 1600 < h < 1700  # the extract is about 1.0 km × 1.65 km
+
+
+def test_a_self_crossing_building_way_is_repaired_and_counted(tmp_path):
+    # a square and a bow-tie (its ring crosses itself): osmium assembles no area for the latter
+    nodes, refs = _square(100, 0, 0)
+    lat, lon = LAT0, LON0 + 4 * D
+    tie = [(lat, lon), (lat + D, lon + D), (lat, lon + D), (lat + D, lon)]
+    nodes += [f'<node id="{200 + k}" version="1" lat="{a:.7f}" lon="{b:.7f}"/>' for k, (a, b) in enumerate(tie)]
+    ways = [_way(100, refs, {"building": "yes"}), _way(200, [200, 201, 202, 203, 200], {"building": "yes"})]
+    path = tmp_path / "bowtie.osm"
+    path.write_text("<?xml version='1.0' encoding='UTF-8'?>\n<osm version=\"0.6\">" + "".join(nodes + ways) + "</osm>")
+    city, summary = import_osm(path)
+    assert summary.building_ways == 2 and summary.imported_ways == 2 and summary.repaired_invalid == 1
+    assert {b.id.split("#")[0] for b in city.buildings} == {"w100", "w200"}
+    assert all(b.footprint.is_valid and b.footprint.area > 1 for b in city.buildings)
+
+
+def test_an_import_whose_every_footprint_is_too_small_says_so(small_osm):
+    with pytest.raises(CityError, match=r"every footprint of its 8 building areas was dropped.*min_area_m2=1000"):
+        import_osm(small_osm, OsmImportConfig(min_area_m2=1000.0))

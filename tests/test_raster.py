@@ -48,5 +48,8 @@ def test_gridspec_rejects_bad_values():
         GridSpec(cell_m=0)
     with pytest.raises(ValueError, match="shape"):
         GridSpec(shape=(0, 5))
+    for heights in ((), (40.0, 10.0), (10.0, 10.0), (10.0, float("nan"))):
+        with pytest.raises(ValueError, match="layer_heights_m must be one or more finite altitudes in increasing"):
+            GridSpec(layer_heights_m=heights)
     g = GridSpec.covering((0, 0, 200, 200), cell_m=4)
     assert g.shape == (50, 50) and g.extent_m == (0, 0, 200, 200)

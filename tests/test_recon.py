@@ -469,6 +469,34 @@ def test_sparse_fill_spreads_samples_and_reports_confidence():
     assert mean.shape == (2, 30, 30) and (epistemic > 0).any()
 
 
+def test_an_interrupted_training_resumes_to_the_uninterrupted_weights(tmp_path, monkeypatch):
+    """A run stopped after epoch 2 and resumed ends with the weights of one that ran through:
+    the checkpoint carries torch's random state (training-time dropout draws from it) as well
+    as the NumPy generator; and a checkpoint resumes only under the settings it was written with."""
+    import uram_sim.recon.train as recon_train
+
+    cfg = TrainConfig(dataset="fixture", epochs=3, batch_size=4, unet=UNetConfig(layers=2, width=8), val_fraction=0.5)
+    train_bayes_unet(replace(cfg, out_dir=str(tmp_path / "through")), progress=False)
+    logged = recon_train.write_training_log
+
+    def stop_at_epoch_3(out, rows):
+        if len(rows) == 3:
+            raise KeyboardInterrupt
+        logged(out, rows)
+
+    monkeypatch.setattr(recon_train, "write_training_log", stop_at_epoch_3)
+    with pytest.raises(KeyboardInterrupt):
+        train_bayes_unet(replace(cfg, out_dir=str(tmp_path / "resumed")), progress=False)
+    monkeypatch.setattr(recon_train, "write_training_log", logged)
+    with pytest.raises(ValueError, match=r"batch_size: 4 then, 2 now.*--restart"):
+        train_bayes_unet(replace(cfg, out_dir=str(tmp_path / "resumed"), batch_size=2), progress=False)
+    train_bayes_unet(replace(cfg, out_dir=str(tmp_path / "resumed")), progress=False)
+    through = torch.load(tmp_path / "through" / "model.pt", weights_only=False)["state_dict"]
+    resumed = torch.load(tmp_path / "resumed" / "model.pt", weights_only=False)["state_dict"]
+    assert through.keys() == resumed.keys()
+    assert all(torch.equal(through[k], resumed[k]) for k in through)
+
+
 def test_training_writes_the_agent_and_resumes(tmp_path):
     cfg = TrainConfig(
         dataset="fixture",
@@ -549,6 +577,17 @@ def test_offline_benchmark_writes_its_tables(tmp_path, capsys):
     sigma = 0.05
     noisy = belief_metrics(truth + rng.normal(0, sigma, truth.shape), np.full_like(truth, sigma**2), truth, valid)
     assert noisy["rmse_db"] == pytest.approx(150 * noisy["rmse"])
+    with pytest.raises(ValueError, match=r"mean \(5, 5\) .* truth's shape \(2, 5, 5\)"):
+        belief_metrics(truth[0], truth[0], truth, valid)  # a belief of one layer
+    from uram_sim.bench.recon_offline import OfflineBenchConfig
+
+    with pytest.raises(ValueError, match=r"iid_fractions holds \[2.0\]: shares, not percentages"):
+        OfflineBenchConfig(iid_fractions=(0.02, 2.0))
+    with pytest.raises(ValueError, match=r"geometry_visible holds \[50.0\]"):
+        OfflineBenchConfig(geometry_visible=(50.0,))
+    with pytest.raises(ValueError, match="trajectory_km must be positive"):
+        OfflineBenchConfig(trajectory_km=(0.0,))
+    assert OfflineBenchConfig(geometry_visible=(0.0, 1.0)).geometry_visible == (0.0, 1.0)
     assert (
         main(
             [

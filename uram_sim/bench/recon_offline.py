@@ -78,10 +78,24 @@ class OfflineBenchConfig:
     def __post_init__(self) -> None:
         if self.latency_repeats < 1:
             raise ValueError(f"latency_repeats must be at least 1, got {self.latency_repeats}")
+        for name, low_open in (("iid_fractions", True), ("geometry_visible", False)):
+            bad = [v for v in getattr(self, name) if not (0 < v <= 1 if low_open else 0 <= v <= 1)]
+            if bad:
+                raise ValueError(
+                    f"{name} holds {bad}: shares, not percentages (0.02 for 2 %), "
+                    f"in {'(0, 1]' if low_open else '[0, 1]'}"
+                )
+        if any(not km > 0 for km in self.trajectory_km):
+            raise ValueError(f"trajectory_km must be positive, got {self.trajectory_km}")
 
 
 def belief_metrics(mean: np.ndarray, uncertainty: np.ndarray, truth: np.ndarray, valid: np.ndarray) -> dict[str, float]:
     """RMSE (normalised, dB, per layer) and calibration of one belief against the truth."""
+    if mean.shape != truth.shape or uncertainty.shape != truth.shape:
+        raise ValueError(
+            f"the belief's mean {mean.shape} and uncertainty {uncertainty.shape} must have the "
+            f"truth's shape {truth.shape} (layers, rows, columns); check the reconstructor's Belief"
+        )
     err = (mean - truth)[valid]
     u = np.maximum(uncertainty[valid], 1e-12)
     rmse = float(np.sqrt(np.mean(err**2)))

@@ -113,6 +113,9 @@ def city_from_dict(doc: Any, origin: str = "<document>") -> City:
         holes = [_parse_ring(h, f"{where} hole") for h in _require(item, "holes", list, where)]
         if len(shell) < 3:
             raise CityError(f"{where}: empty footprint (a polygon needs at least three corners, got {len(shell)})")
+        for k, hole in enumerate(holes):
+            if len(hole) < 3:
+                raise CityError(f"{where}: hole {k} has {len(hole)} corners; a hole needs at least three, or remove it")
         tags = _require(item, "tags", dict, where)
         if not all(isinstance(k, str) and isinstance(v, str) for k, v in tags.items()):
             raise CityError(f"{where}: tags must map strings to strings")

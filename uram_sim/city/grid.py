@@ -7,6 +7,7 @@ row 0 is the southern edge, so arrays are plotted with ``origin="lower"``.
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass
 
@@ -37,6 +38,14 @@ class GridSpec:
             raise ValueError(f"GridSpec.shape must be two positive integers (rows, cols), got {self.shape!r}")
         if not all(math.isfinite(v) for v in self.origin_m):
             raise ValueError(f"GridSpec.origin_m must be finite, got {self.origin_m!r}")
+        heights = self.layer_heights_m
+        increasing = all(b > a for a, b in itertools.pairwise(heights))
+        if not heights or not all(math.isfinite(h) for h in heights) or not increasing:
+            # the layers are interpolated between in this order: unsorted, they would swap values
+            raise ValueError(
+                f"GridSpec.layer_heights_m must be one or more finite altitudes in increasing order [m], "
+                f"got {heights!r}"
+            )
 
     @classmethod
     def covering(

@@ -154,6 +154,7 @@ def _read(path: Path) -> tuple[list[tuple[str, list, dict[str, str]]], OsmImport
     relation_ids_with_area: set[int] = set()
     building_way_ids: list[int] = []
     building_relation_ids: list[int] = []
+    closed_ways: dict[int, tuple[list, dict[str, str]]] = {}
     for obj in osmium.FileProcessor(str(path)).with_areas():
         if obj.is_way():
             if not _is_building(obj.tags):
@@ -164,6 +165,8 @@ def _read(path: Path) -> tuple[list[tuple[str, list, dict[str, str]]], OsmImport
                 summary.skipped_incomplete_ways += 1
             elif len(obj.nodes) < 4 or obj.nodes[0].ref != obj.nodes[-1].ref:
                 summary.skipped_unclosed_ways += 1
+            else:
+                closed_ways[obj.id] = ([(n.lon, n.lat) for n in obj.nodes], dict(obj.tags))
         elif obj.is_relation():
             if obj.tags.get("type") == "multipolygon" and _is_building(obj.tags):
                 summary.building_relations += 1
@@ -175,9 +178,16 @@ def _read(path: Path) -> tuple[list[tuple[str, list, dict[str, str]]], OsmImport
                 shell = [(n.lon, n.lat) for n in outer]
                 holes = [[(n.lon, n.lat) for n in inner] for inner in obj.inner_rings(outer)]
                 polygons.append((shell, holes))
+            if not polygons:  # osmium gave up on the rings (a way that crosses itself)
+                continue
             prefix = "w" if obj.from_way() else "r"
             (way_ids_with_area if obj.from_way() else relation_ids_with_area).add(obj.orig_id())
             areas.append((f"{prefix}{obj.orig_id()}", polygons, dict(obj.tags)))
+    # osmium assembles no area from a closed way whose ring crosses itself (a bow-tie); its
+    # ring goes on as drawn, and the import repairs it like any invalid polygon
+    for way_id, (ring, tags) in closed_ways.items():
+        if way_id not in way_ids_with_area:
+            areas.append((f"w{way_id}", [(ring, [])], tags))
     # A building way that is also an outer member of an imported building relation is
     # drawn by the relation; keeping both would stack two buildings on one footprint.
     drawn = set().union(*(relation_outer_ways[r] for r in relation_ids_with_area if r in relation_outer_ways))
@@ -254,6 +264,12 @@ def import_osm(path: str | os.PathLike[str], config: OsmImportConfig | None = No
     summary.imported_ways = sum(1 for i in imported_ids if i.startswith("w"))
     summary.imported_relations = sum(1 for i in imported_ids if i.startswith("r"))
     summary.buildings = len(buildings)
+    if not buildings:
+        raise CityError(
+            f"{p}: every footprint of its {len(areas)} building areas was dropped "
+            f"({summary.skipped_invalid} invalid, the others smaller than min_area_m2={cfg.min_area_m2} m²); "
+            "lower min_area_m2 or pick an area with buildings"
+        )
     x_max = max(b.footprint.bounds[2] for b in buildings)
     y_max = max(b.footprint.bounds[3] for b in buildings)
     geo_origin_lon, geo_origin_lat = proj(x_min, y_min, inverse=True)
