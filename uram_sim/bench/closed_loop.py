@@ -48,6 +48,7 @@ from uram_sim.radio.dataset import dataset_dir, load_manifest
 from uram_sim.radio.field import CLIP_DB
 from uram_sim.recon.registry import RECONSTRUCTORS, reconstructor_weights_file
 from uram_sim.recon.unet import native_bf16
+from uram_sim.settings import changed_settings
 
 EPISODE_RNG_VERSION = 2  # see the store stamp in :func:`run_closed_loop`
 
@@ -300,7 +301,7 @@ def _check_stamp(out: Path, stamp: dict[str, Any], has_rows: bool) -> None:
     if previous is None:
         return
     now = json.loads(json.dumps(stamp, default=str))  # the types the file holds
-    changed = sorted(k for k in now if previous.get(k) != now[k])
+    changed = changed_settings(previous, now)
     if changed:
         raise ValueError(
             f"{out}/ holds episodes flown with other {' and '.join(changed)} than this run's; "

@@ -24,6 +24,7 @@ from uram_sim.envs.radio_mapping import RadioMappingConfig, RadioMappingEnv
 from uram_sim.envs.rollout import run_episode
 from uram_sim.fileio import atomic_write_bytes, atomic_write_text
 from uram_sim.policy.planner import PolicyPlanner
+from uram_sim.settings import changed_settings
 from uram_sim.training_log import write_training_log
 
 
@@ -191,8 +192,8 @@ def write_train_config(path: Path, doc: dict[str, Any], resumed: bool) -> None:
     if resumed and path.is_file():
         before = json.loads(path.read_text(encoding="utf-8"))
         earlier = before.pop("earlier", [])
-        unchanged = ("total_steps", "out_dir")  # how far a run goes and where it is written
-        changed = sorted(k for k in before.keys() | doc.keys() if k not in unchanged and before.get(k) != doc.get(k))
+        # how far a run goes and where it is written do not change what it trains
+        changed = changed_settings(before, doc, ignored=("total_steps", "out_dir"))
         if changed:
             print(f"train policy: resuming {path.parent}/ with other {', '.join(changed)} than its checkpoint's")
             earlier.append(before)

@@ -10,6 +10,7 @@ from typing import Any
 import torch
 
 from uram_sim.fileio import atomic_write_bytes
+from uram_sim.settings import changed_settings
 
 
 def save_torch(record: Any, path: str | os.PathLike[str]) -> None:
@@ -35,7 +36,7 @@ def load_training_checkpoint(path: str | os.PathLike[str], settings: dict[str, A
     if stored is None:
         warnings.warn(f"{path} predates the settings record; resuming it unchecked", stacklevel=2)
     elif stored != settings:
-        changed = sorted(k for k in stored.keys() | settings.keys() if stored.get(k) != settings.get(k))
+        changed = changed_settings(stored, settings)
         detail = "; ".join(f"{k}: {stored.get(k)!r} then, {settings.get(k)!r} now" for k in changed)
         raise ValueError(
             f"{path} was written with other settings ({detail}); restart training (--restart) or use another --out-dir"

@@ -401,7 +401,6 @@ def train_bayes_unet(
                 optimizer=opt.state_dict(),
                 epoch=epoch + 1,
                 rng=rng,
-                config=_config_doc(cfg),
             ),
             ckpt_path,
         )
