@@ -171,3 +171,23 @@ def test_an_episode_that_ends_stuck_with_budget_left_is_charged_the_terminal_ter
     _, reward, term, _, info = env.step(action)
     assert term and info["stuck"] and env.budget_left_m > 0
     assert reward == pytest.approx(-env.config.reward_beta * env.sigma / env.sigma0)
+    assert info["looks_again"] == 1  # it looked once more before giving up
+
+
+def test_a_drone_that_runs_out_of_candidates_looks_again_before_it_gives_up(monkeypatch):
+    from uram_sim.mapping.occupancy import OccupancyMap
+
+    env = RadioMappingEnv(_config())
+    env.reset(seed=4)
+    action = int(np.flatnonzero(env.candidates.valid)[0])
+    fuse = env._fuse
+
+    def forget_the_flight(frames):  # the step's own frames are lost: the drone knows no free space
+        monkeypatch.setattr(env, "_fuse", fuse)
+        env.occupancy = OccupancyMap(env.occupancy.grid)
+
+    monkeypatch.setattr(env, "_fuse", forget_the_flight)
+    _, _, term, _, info = env.step(action)
+    # the frame taken where it stopped shows it a way on
+    assert info["looks_again"] == 1 and not info["stuck"] and not term
+    assert env.candidates.valid.any() and env.occupancy.counts()["free"] > 0

@@ -129,3 +129,22 @@ def test_search_planners_pick_valid_candidates_towards_uncertainty(name, seen_to
     assert cands.valid[a]
     west = cands.points_m[cands.valid][:, 0].min()
     assert cands.points_m[a, 0] < 60 and cands.points_m[a, 0] <= west + 25  # heads west
+
+
+def test_rows_the_uniform_draws_miss_are_filled_from_the_known_safe_voxels(seen_tower):
+    city, occ = seen_tower
+    pos = np.array([60.0, 100.0, 25.0])
+    few_draws = {"candidates": 16, "tries_per_candidate": 1}  # 16 uniform draws: many miss
+    uniform = sample_candidates(
+        pos, occ, city.extent_m, PRMConfig(**few_draws, fill_from_safe_voxels=False), np.random.default_rng(0)
+    )
+    filled = sample_candidates(pos, occ, city.extent_m, PRMConfig(**few_draws), np.random.default_rng(0))
+    assert uniform.valid.sum() < 16 and filled.valid.all()
+    # the uniform draws come first, unchanged; the fill obeys the same rules
+    n = int(uniform.valid.sum())
+    assert np.array_equal(filled.points_m[:n], uniform.points_m[:n])
+    p = filled.points_m
+    d = np.linalg.norm(p - pos, axis=1)
+    assert (d <= 50 + 1e-9).all() and (d >= 5).all() and ((p[:, 2] >= 10) & (p[:, 2] <= 40)).all()
+    assert occ.segments_are_free(np.broadcast_to(pos, p.shape), p, 1.5, 4.0).all()
+    assert len(np.unique(p.round(6), axis=0)) == 16

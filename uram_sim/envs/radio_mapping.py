@@ -149,7 +149,9 @@ class RadioMappingEnv(gym.Env):
 
     Terminated when the budget is spent (the last segment is cut at the remaining budget, so
     no episode exceeds it), on a crash, or when no candidate is valid (``info["stuck"]``; a
-    step taken then ends the episode where it is). A drawn start whose first view offers no
+    step taken then ends the episode where it is). Before ending stuck the drone takes one
+    more depth frame where it is and the candidates are drawn again (``info["looks_again"]``
+    counts these frames). A drawn start whose first view offers no
     valid candidate is drawn again, up to 10 times.
 
     ## Arguments
@@ -262,8 +264,9 @@ class RadioMappingEnv(gym.Env):
         self.samples: list[Measurements] = []
         self.budget_left_m = self.config.budget_km * 1000.0
         self.flown_m, self.steps, self.crashed = 0.0, 0, False
+        self.looks_again = 0  # depth frames taken because the candidates ran out
         self.last_trajectory = Trajectory.empty()
-        self._fuse([self._sim.camera.capture(self._sim.data, 0.0)])
+        self._fuse([self._sim.look()])
         self._new_candidates()
 
     def close(self) -> None:
@@ -324,6 +327,8 @@ class RadioMappingEnv(gym.Env):
         t5 = time.perf_counter()
         self._new_candidates()
         self.timings["prm"] += time.perf_counter() - t5
+        if not exhausted and not self.candidates.valid.any():
+            self._look_again()
         stuck = not exhausted and not self.candidates.valid.any()
         if exhausted or stuck:
             reward = self._final_reward()
@@ -400,6 +405,25 @@ class RadioMappingEnv(gym.Env):
         self.belief: Belief = self.reconstructor.reconstruct(self.observation)
         self.sigma = self.belief.total_uncertainty(self.scene.valid)
 
+    def _look_again(self) -> None:
+        """Take a depth frame where the drone is, update the belief and draw the candidates again.
+
+        The camera frames only every ``min_move_m``, so a short step can leave the drone where
+        it knows no safe way on; a hovering drone would look before giving up."""
+        cam0 = self._sim.camera_seconds
+        frame = self._sim.look()
+        self.timings["camera"] += self._sim.camera_seconds - cam0
+        t1 = time.perf_counter()
+        self._fuse([frame])
+        t2 = time.perf_counter()
+        self._update_belief()
+        t3 = time.perf_counter()
+        self._new_candidates()
+        self.timings["fusion"] += t2 - t1
+        self.timings["belief"] += t3 - t2
+        self.timings["prm"] += time.perf_counter() - t3
+        self.looks_again += 1
+
     def _new_candidates(self) -> None:
         self.candidates = sample_candidates(
             self._sim.position_m, self.occupancy, self.scene.city.extent_m, self.prm, self.np_random
@@ -439,6 +463,7 @@ class RadioMappingEnv(gym.Env):
             "distance_m": self.flown_m,
             "budget_left_m": self.budget_left_m,
             "steps": self.steps,
+            "looks_again": self.looks_again,
             "crashed": self.crashed,
             "scene": self.scene.entry["id"],
             **extra,

@@ -4,8 +4,12 @@ At each decision step ``m`` candidates are drawn uniformly in the ball of radius
 the drone, inside the altitude band and the scene, and each is accepted only if the
 straight segment to it passes the occupancy check with the safety margin (known-free
 space only; near the drone without the margin, so that it can leave an obstacle it has
-just discovered). Draws are retried a bounded number of times; rows that could not be filled
-are marked invalid, never silently replaced.
+just discovered). Draws are retried a bounded number of times.
+
+A nadir camera knows little free space around the drone, so the uniform draws can all miss
+it. Rows they leave unfilled are then drawn among the known-safe voxels in the ball (a
+uniform point inside a voxel whose whole margin is known free), checked the same way. Rows
+that still cannot be filled are marked invalid, never silently replaced.
 """
 
 from __future__ import annotations
@@ -31,6 +35,8 @@ class PRMConfig:
         edge_margin_m: Least distance to the scene's edge [m].
         escape_m: Near the drone (within this distance) a segment needs known-free voxels but
             not the margin, so a drone that finds itself near a newly seen obstacle can leave [m].
+        fill_from_safe_voxels: Fill the rows the uniform draws leave empty with points drawn
+            among the known-safe voxels in the ball (see the module docstring).
     """
 
     candidates: int = 16
@@ -41,6 +47,7 @@ class PRMConfig:
     tries_per_candidate: int = 20
     edge_margin_m: float = 2.0
     escape_m: float = 4.0
+    fill_from_safe_voxels: bool = True
 
     def __post_init__(self) -> None:
         if self.candidates < 1 or not self.radius_m > self.min_distance_m:
@@ -74,11 +81,31 @@ def sample_candidates(
     d = rng.normal(size=(n_draw, 3))
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     r = cfg.radius_m * rng.random(n_draw) ** (1 / 3)  # uniform in the ball
-    pts = pos + d * r[:, None]
+    accepted = _flyable(pos, pos + d * r[:, None], occupancy, extent_m, cfg)[: cfg.candidates]
+    if len(accepted) < cfg.candidates and cfg.fill_from_safe_voxels:
+        fill = _flyable(pos, _safe_points(pos, occupancy, cfg, rng), occupancy, extent_m, cfg)
+        accepted = np.concatenate([accepted, fill[: cfg.candidates - len(accepted)]])
+    points = np.tile(pos, (cfg.candidates, 1))
+    points[: len(accepted)] = accepted
+    valid = np.zeros(cfg.candidates, bool)
+    valid[: len(accepted)] = True
+    return Candidates(points, valid)
+
+
+def _flyable(
+    pos: np.ndarray,
+    pts: np.ndarray,
+    occupancy: OccupancyMap,
+    extent_m: tuple[float, float, float, float],
+    cfg: PRMConfig,
+) -> np.ndarray:
+    """The points (in their order) inside the ball, the band and the scene whose segment from
+    ``pos`` passes the occupancy check."""
     x0, y0, x1, y1 = extent_m
     e = cfg.edge_margin_m
     lo, hi = cfg.altitude_band_m
-    inside = (
+    r = np.linalg.norm(pts - pos, axis=1)
+    pts = pts[
         (pts[:, 0] > x0 + e)
         & (pts[:, 0] < x1 - e)
         & (pts[:, 1] > y0 + e)
@@ -86,16 +113,28 @@ def sample_candidates(
         & (pts[:, 2] >= lo)
         & (pts[:, 2] <= hi)
         & (r >= cfg.min_distance_m)
-    )
-    pts = pts[inside]
-    ok = (
-        occupancy.segments_are_free(np.broadcast_to(pos, pts.shape), pts, cfg.margin_m, cfg.escape_m)
-        if len(pts)
-        else np.zeros(0, bool)
-    )
-    accepted = pts[ok][: cfg.candidates]
-    points = np.tile(pos, (cfg.candidates, 1))
-    points[: len(accepted)] = accepted
-    valid = np.zeros(cfg.candidates, bool)
-    valid[: len(accepted)] = True
-    return Candidates(points, valid)
+        & (r <= cfg.radius_m)
+    ]
+    if not len(pts):
+        return pts
+    return pts[occupancy.segments_are_free(np.broadcast_to(pos, pts.shape), pts, cfg.margin_m, cfg.escape_m)]
+
+
+def _safe_points(pos: np.ndarray, occupancy: OccupancyMap, cfg: PRMConfig, rng: np.random.Generator) -> np.ndarray:
+    """Up to ``candidates × tries_per_candidate`` points ``(N, 3)``, each uniform inside a
+    different known-safe voxel near the ball and the band, the voxels in random order."""
+    grid = occupancy.grid
+    origin, v = np.asarray(grid.origin_m), grid.voxel_m
+    lo = np.clip(np.floor((pos - cfg.radius_m - origin) / v).astype(int), 0, None)
+    hi = np.minimum(np.ceil((pos + cfg.radius_m - origin) / v).astype(int) + 1, grid.shape)
+    safe = occupancy.safe_voxels(cfg.margin_m)[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]]
+    idx = np.argwhere(safe) + lo
+    centre_m = origin + (idx + 0.5) * v
+    band_lo, band_hi = cfg.altitude_band_m
+    idx = idx[
+        (np.linalg.norm(centre_m - pos, axis=1) <= cfg.radius_m + v)
+        & (centre_m[:, 2] >= band_lo - v)
+        & (centre_m[:, 2] <= band_hi + v)
+    ]
+    idx = idx[rng.permutation(len(idx))[: cfg.candidates * cfg.tries_per_candidate]]
+    return origin + (idx + rng.random(idx.shape)) * v

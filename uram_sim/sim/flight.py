@@ -376,6 +376,17 @@ class DroneSim:
         )
         return FlightResult(outcome, traj, frames, crash_with, float(d.time - t0), time.perf_counter() - wall0)
 
+    def look(self) -> DepthFrame:
+        """Take one depth frame now, where the drone is (counted like the frames taken in flight,
+        so the next one in flight comes after ``min_move_m`` more)."""
+        if self.camera is None:
+            raise ValueError("this DroneSim has no depth camera; construct it with camera=True to take frames")
+        c0 = time.perf_counter()
+        frame = self.camera.capture(self.data, float(self.data.time))
+        self.camera_seconds += time.perf_counter() - c0
+        self._last_frame_at = frame.position_m.copy()
+        return frame
+
     def fly_to(self, waypoint_m: tuple[float, float, float] | np.ndarray) -> FlightResult:
         """Fly a straight segment from the current position to ``waypoint_m`` and stop there."""
         target = np.asarray(waypoint_m, dtype=float)
