@@ -230,7 +230,7 @@ def test_retrained_weights_fly_again_only_the_episodes_that_loaded_them(tmp_path
     summary = run_closed_loop(cfg, progress=False)
     assert summary["episodes"] == 4 and {c["reconstructor"] for c in summary["cells"]} == {spec, "idw"}
     rows = {r["reconstructor"]: r for r in EpisodeStore(Path(cfg.out_dir) / "episodes.jsonl").rows()}
-    every_row = {"episode", "reconstructor_code", "planner_code"}
+    every_row = {"episode", "reconstructor_code", "planner_code", "environment_code"}
     assert (
         set(rows[spec]["provenance"]) == {"reconstructor"} | every_row and set(rows["idw"]["provenance"]) == every_row
     )
@@ -288,6 +288,23 @@ def test_a_parts_code_digest_covers_what_it_imports_and_not_the_other_parts(tmp_
     dkl, unet = RECONSTRUCTORS.code_modules("gp_dkl"), RECONSTRUCTORS.code_modules("bayes_unet")
     assert {"uram_sim.recon.exact_gp", "uram_sim.recon.baselines", "uram_sim.recon.gp_dkl"} <= set(dkl)
     assert "uram_sim.recon.unet" in unet and not {"uram_sim.recon.gp_dkl", "uram_sim.recon.baselines"} & set(unet)
+
+
+def test_the_environments_code_digest_covers_the_episode_loop_and_not_the_parts():
+    from uram_sim.planning.planners import PLANNERS
+    from uram_sim.recon.registry import RECONSTRUCTORS
+    from uram_sim.registry import source_modules
+
+    env = set(source_modules("uram_sim.envs.rollout", skip=(PLANNERS.loader, RECONSTRUCTORS.loader)))
+    assert {
+        "uram_sim.envs.radio_mapping",
+        "uram_sim.planning.prm",
+        "uram_sim.mapping.occupancy",
+        "uram_sim.mapping.heightmap",
+        "uram_sim.radio.scanner",
+        "uram_sim.sim.flight",
+    } <= env
+    assert not {"uram_sim.recon.bayes_unet", "uram_sim.recon.gp_dkl", "uram_sim.policy.planner"} & env
 
 
 def test_registries_name_the_weights_a_part_loads(tmp_path):

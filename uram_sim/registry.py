@@ -102,14 +102,17 @@ class Registry:
             KeyError: no such name.
         """
         name, _ = self.resolve(spec)
-        return source_digest(self._factories[name].__module__, skip=self._loader())
+        return source_digest(self._factories[name].__module__, skip=(self.loader,))
 
     def code_modules(self, name: str) -> list[str]:
         """The modules :meth:`code_digest` covers for the part ``name``."""
         self._check(name)
-        return sorted(source_modules(self._factories[name].__module__, skip=self._loader()))
+        return sorted(source_modules(self._factories[name].__module__, skip=(self.loader,)))
 
-    def _loader(self) -> tuple[str, str]:
+    @property
+    def loader(self) -> tuple[str, str]:
+        """``(module, function)`` of the loader that imports the built-in parts, for the
+        ``skip`` of :func:`source_digest`."""
         return self._load_builtins.__module__, self._load_builtins.__name__
 
     def available(self) -> list[str]:
@@ -133,7 +136,7 @@ class Registry:
             raise KeyError(f"no {self.kind} named {name!r}; registered: {', '.join(sorted(self._factories))}")
 
 
-def source_digest(module: str, skip: tuple[str, str] | None = None) -> str:
+def source_digest(module: str, skip: tuple[tuple[str, str], ...] = ()) -> str:
     """SHA-256 over the code of :func:`source_modules`: each file's syntax tree without its
     docstrings (comments and layout are not in it), so an edit to the documentation does not
     count as a change of code. Files are read anew when they change on disk."""
@@ -161,11 +164,11 @@ def _code_of(path: Path, mtime_ns: int, size: int) -> bytes:
     return ast.dump(tree).encode()
 
 
-def source_modules(module: str, skip: tuple[str, str] | None = None) -> dict[str, Path]:
+def source_modules(module: str, skip: tuple[tuple[str, str], ...] = ()) -> dict[str, Path]:
     """Source file by module name: ``module``, its parent packages and every module of its
     top-level package that they import, transitively. Imports are read from the source, so
-    those made inside functions count too; ``skip`` is ``(module, function)``, a function whose
-    imports are not followed. A module without a source file (``__main__`` of an interactive
+    those made inside functions count too; ``skip`` holds ``(module, function)`` pairs,
+    functions whose imports are not followed. A module without a source file (``__main__`` of an interactive
     session) has none."""
     root = module.split(".")[0]
     found: dict[str, Path] = {}
@@ -181,7 +184,7 @@ def source_modules(module: str, skip: tuple[str, str] | None = None) -> dict[str
         parts = name.split(".")
         pending += [".".join(parts[:k]) for k in range(1, len(parts))]  # importing it runs its packages
         package = name if origin.name == "__init__.py" else ".".join(parts[:-1])
-        skipped = skip[1] if skip and skip[0] == name else None
+        skipped = next((function for owner, function in skip if owner == name), None)
         stat = origin.stat()
         imported = _file_imports(origin, stat.st_mtime_ns, stat.st_size, package, skipped)
         pending += [m for m in imported if m.split(".")[0] == root]

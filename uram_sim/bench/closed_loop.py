@@ -5,8 +5,9 @@ manifest (evaluation scenes × transmitters, each with its start pose and seed),
 in MuJoCo by default. One row per episode goes to ``episodes.jsonl`` as soon as the episode
 ends, so an interrupted run continues where it stopped (a torn last line is ignored). Each
 row keeps the SHA-256 of the trained weights its episode loaded and of the source code of its
-reconstructor and planner (:func:`task_provenance`), so a rerun after an agent is retrained
-or its code changes flies again only that agent's episodes; a store refuses outright to mix
+reconstructor, its planner and the environment (:func:`task_provenance`), so a rerun after an
+agent is retrained or its code changes flies again only that agent's episodes, and one after
+the environment's code changes flies every episode again; a store refuses outright to mix
 episodes flown with other environment, scene or planner settings. The reports are rewritten
 from that store at the end:
 
@@ -48,6 +49,7 @@ from uram_sim.radio.dataset import dataset_dir, load_manifest
 from uram_sim.radio.field import CLIP_DB
 from uram_sim.recon.registry import RECONSTRUCTORS, reconstructor_weights_file
 from uram_sim.recon.unet import native_bf16
+from uram_sim.registry import source_digest
 from uram_sim.settings import changed_settings
 
 EPISODE_RNG_VERSION = 2  # see the store stamp in :func:`run_closed_loop`
@@ -244,13 +246,15 @@ def task_provenance(
     code: dict[tuple[str, str], str] | None = None,
 ) -> dict[str, str]:
     """What an episode of ``task`` ran: by role, the SHA-256 of the trained weights it loads
-    (``reconstructor``, ``planner``; a part without weights has no entry) and of the source
+    (``reconstructor``, ``planner``; a part without weights has no entry), of the source
     code of its parts (``reconstructor_code``, ``planner_code``: :meth:`Registry.code_digest
-    <uram_sim.registry.Registry.code_digest>`), and which episode it was (``episode``: scene,
+    <uram_sim.registry.Registry.code_digest>`) and of the environment
+    (``environment_code``: :func:`environment_code_digest`), and which episode it was (``episode``: scene,
     transmitter, seed and the checksum of the scene's fields, since a manifest's episode ids
     are numbered in order and name other episodes when the dataset changes). Each row of the
     store keeps these, so a retrained agent, a change to an agent's code or a rebuilt scene
-    invalidates only the episodes it took part in.
+    invalidates only the episodes it took part in, and a change to the environment's code
+    invalidates all of them.
 
     ``code`` keeps the code digests by (role, name) across the tasks of one run, which share a
     handful of parts.
@@ -278,7 +282,18 @@ def task_provenance(
         if (role, name) not in code:
             code[role, name] = registry.code_digest(name)
         digests[f"{role}_code"] = code[role, name]
+    if ("environment", "") not in code:
+        code["environment", ""] = environment_code_digest()
+    digests["environment_code"] = code["environment", ""]
     return digests
+
+
+def environment_code_digest() -> str:
+    """SHA-256 over the code an episode runs besides its two parts: the rollout loop and the
+    environment with all it imports (the PRM, occupancy and height-map fusion, the scanner,
+    the flight and the camera). The registries' loaders are not followed, so the parts' own
+    code stays in their own digests."""
+    return source_digest("uram_sim.envs.rollout", skip=(PLANNERS.loader, RECONSTRUCTORS.loader))
 
 
 def _file_sha256(path: Path) -> str:
