@@ -20,9 +20,9 @@ from pathlib import Path
 
 import numpy as np
 
-from uram_sim.bench.closed_loop import ClosedLoopConfig, EpisodeStore, run_closed_loop
+from uram_sim.bench.closed_loop import ClosedLoopConfig, run_closed_loop
 from uram_sim.envs.radio_mapping import RadioMappingConfig
-from uram_sim.fileio import atomic_write_text
+from uram_sim.fileio import JsonLinesStore, atomic_write_text
 
 
 def initial_rmse(row: dict, initial_m: float) -> float:
@@ -59,7 +59,7 @@ def main(argv: list[str]) -> int:
         planner_kwargs={p: {"initial_m": args.initial_m} for p in ("field_tour", "field_lawnmower")},
     )
     run_closed_loop(cfg)
-    rows = EpisodeStore(Path(args.out_dir) / "episodes.jsonl").rows()
+    rows = JsonLinesStore(Path(args.out_dir) / "episodes.jsonl").rows()
     by = {(r["planner"], r["episode"]): r for r in rows if r["budget_km"] == budget_km}
     episodes = sorted({e for p, e in by if p == "field_tour"} & {e for p, e in by if p == "field_lawnmower"})
     if not episodes:

@@ -13,7 +13,6 @@ from conftest import load_script
 
 from uram_sim.bench.closed_loop import (
     ClosedLoopConfig,
-    EpisodeStore,
     markdown_table,
     plan_tasks,
     run_closed_loop,
@@ -21,6 +20,7 @@ from uram_sim.bench.closed_loop import (
 )
 from uram_sim.envs import RadioMappingConfig, RadioMappingEnv
 from uram_sim.envs.rollout import run_episode
+from uram_sim.fileio import JsonLinesStore
 from uram_sim.planning.planners import available_planners, make_planner
 from uram_sim.sim.scene import SceneConfig
 
@@ -81,7 +81,7 @@ def test_closed_loop_writes_the_reports_and_resumes(tmp_path, monkeypatch):
     store = out / "episodes.jsonl"
     lines = store.read_text().splitlines()
     store.write_text("\n".join(lines[:-1]) + "\n" + lines[-1][:20])
-    assert len(EpisodeStore(store).rows()) == 7
+    assert len(JsonLinesStore(store).rows()) == 7
     again = run_closed_loop(cfg, progress=False)
     assert again["episodes"] == 8 and len(store.read_text().splitlines()) == 8
     flown = {json.loads(x)["key"]: json.loads(x)["rmse"] for x in store.read_text().splitlines()}
@@ -143,7 +143,7 @@ def test_closed_loop_rejects_bad_settings(tmp_path):
     with pytest.raises(ValueError, match="damaged"):
         store = tmp_path / "s.jsonl"
         store.write_text('{"a": 1}\nnot json\n{"b": 2}\n')
-        EpisodeStore(store).rows()
+        JsonLinesStore(store).rows()
 
 
 def test_markdown_table_has_the_papers_layout():
@@ -199,7 +199,7 @@ def test_field_test_script_compares_the_tour_with_a_lawnmower_from_the_same_star
     assert module.main([*argv, "--flight-mode", "kinematic", "--workers", "1", "--out-dir", str(tmp_path)]) == 0
     summary = json.loads((tmp_path / "field_test.json").read_text())
     assert summary["episodes"] == 2 and "lawnmower of the same length" in (tmp_path / "field_test.md").read_text()
-    rows = {(r["planner"], r["episode"]): r for r in EpisodeStore(tmp_path / "episodes.jsonl").rows()}
+    rows = {(r["planner"], r["episode"]): r for r in JsonLinesStore(tmp_path / "episodes.jsonl").rows()}
     for ep in ("e000", "e001"):
         tour, mower = rows[("field_tour", ep)], rows[("field_lawnmower", ep)]
         k = next(i for i, d in enumerate(tour["distance_per_step_m"]) if d >= 50)
@@ -229,7 +229,7 @@ def test_retrained_weights_fly_again_only_the_episodes_that_loaded_them(tmp_path
     cfg = _bench(tmp_path, reconstructors=(spec, "idw"), planners=("greedy",), budgets_km=(0.1,))
     summary = run_closed_loop(cfg, progress=False)
     assert summary["episodes"] == 4 and {c["reconstructor"] for c in summary["cells"]} == {spec, "idw"}
-    rows = {r["reconstructor"]: r for r in EpisodeStore(Path(cfg.out_dir) / "episodes.jsonl").rows()}
+    rows = {r["reconstructor"]: r for r in JsonLinesStore(Path(cfg.out_dir) / "episodes.jsonl").rows()}
     every_row = {"episode", "reconstructor_code", "planner_code", "environment_code"}
     assert (
         set(rows[spec]["provenance"]) == {"reconstructor"} | every_row and set(rows["idw"]["provenance"]) == every_row
@@ -241,7 +241,7 @@ def test_retrained_weights_fly_again_only_the_episodes_that_loaded_them(tmp_path
     assert again["episodes"] == 4 and _lines(cfg) == 6  # the UNet's two episodes flown again, not IDW's
     after = {c["reconstructor"]: c["rmse_avg"] for c in again["cells"]}
     assert after["idw"] == before["idw"]
-    flown = [r["provenance"] for r in EpisodeStore(Path(cfg.out_dir) / "episodes.jsonl").rows()]
+    flown = [r["provenance"] for r in JsonLinesStore(Path(cfg.out_dir) / "episodes.jsonl").rows()]
     assert flown[-1] != rows[spec]["provenance"] and flown[-1]["reconstructor"] == flown[-2]["reconstructor"]
     with pytest.raises(FileNotFoundError, match="no weights at"):
         run_closed_loop(replace(cfg, reconstructors=(f"bayes_unet@{tmp_path / 'none.pt'}",)), progress=False)
@@ -251,7 +251,7 @@ def test_changed_code_flies_again_only_the_episodes_it_ran(tmp_path):
     cfg = _bench(tmp_path, reconstructors=("idw", "gp_dkl"), planners=("greedy",), budgets_km=(0.1,))
     run_closed_loop(cfg, progress=False)
     store = Path(cfg.out_dir) / "episodes.jsonl"
-    rows = EpisodeStore(store).rows()
+    rows = JsonLinesStore(store).rows()
     # as if GP-DKL's code had changed since its episodes were flown, and as a row from before
     # rows carried their provenance
     for r in rows:
@@ -261,7 +261,7 @@ def test_changed_code_flies_again_only_the_episodes_it_ran(tmp_path):
     store.write_text("".join(json.dumps(r) + "\n" for r in rows))
     redone = {rows[0]["key"]} | {r["key"] for r in rows if r["reconstructor"] == "gp_dkl"}
     assert run_closed_loop(cfg, progress=False)["episodes"] == 4 and _lines(cfg) == 4 + len(redone)
-    assert {r["key"] for r in EpisodeStore(store).rows()[4:]} == redone
+    assert {r["key"] for r in JsonLinesStore(store).rows()[4:]} == redone
 
 
 def test_a_parts_code_digest_covers_what_it_imports_and_not_the_other_parts(tmp_path, monkeypatch):

@@ -1,5 +1,6 @@
 """Stage I: observations, beliefs, the registry, the baselines and the Bayesian UNet."""
 
+import json
 import math
 from dataclasses import replace
 
@@ -71,6 +72,27 @@ def test_flight_legs_are_the_flight_a_trajectory_mask_observes():
     flown[tuple(cells.T)] = True
     mask = trajectory_radio_mask(valid, GRID, 1.0, np.random.default_rng(3), max_length_m=300.0)
     assert np.array_equal(mask, flown)
+
+
+def test_a_flight_is_exactly_its_length_and_keeps_clear_of_the_buildings():
+    from uram_sim.recon.masks import flight_path
+
+    height = np.zeros(GRID.shape)
+    height[5:20, 5:20] = 25.0  # a block over most of the scene, below the top layer (30 m)
+    for height_m in (None, height):
+        legs = list(flight_path(GRID, np.random.default_rng(5), max_length_m=1000.0, height_m=height_m))
+        flown = sum(float(np.linalg.norm(leg[-1] - leg[0])) for leg in legs)
+        assert flown == pytest.approx(1000.0)  # the last leg is cut at the length
+        pts = np.concatenate(legs)
+        assert np.linalg.norm(np.diff(legs[0], axis=0), axis=1).max() <= 1.0 + 1e-9  # 10 Hz at 10 m/s
+        row, col = (np.clip((pts[:, k] / GRID.cell_m).astype(int), 0, 24) for k in (1, 0))
+        over_block = pts[:, 2] < height[row, col] + 2.0
+        if height_m is None:
+            assert over_block.any()  # a flight that ignores the buildings flies through them
+        else:
+            assert not over_block.any()
+    with pytest.raises(ValueError, match="no start clear of the buildings"):
+        next(flight_path(GRID, np.random.default_rng(0), height_m=np.full(GRID.shape, 40.0)))
 
 
 def test_scanner_readings_are_noisy_and_censored_at_the_floor_as_the_scanner_reports_them(fixture_maps):
@@ -613,6 +635,8 @@ def test_offline_benchmark_writes_its_tables(tmp_path, capsys):
         "summary.md",
         "rmse_vs_sampling.png",
         "rmse_per_altitude.png",
+        "fields.jsonl",  # each field's rows as it was done, so that a rerun continues
+        "fields.stamp.json",
     }
     table = (tmp_path / "summary.md").read_text()
     assert table.count("| idw |") == 2 * 21  # 3 geometry shares × (4 i.i.d. + 3 flight masks), overall and per altitude
@@ -714,6 +738,53 @@ def test_offline_benchmark_repeats_its_timing_without_moving_the_scores():
 
     with pytest.raises(ValueError, match=r"'test-uncopyable' cannot be copied.*--latency-repeats 1"):
         run_offline_benchmark(replace(cfg, reconstructors=("test-uncopyable",), latency_repeats=2), lambda _: None)
+
+
+def test_an_interrupted_offline_benchmark_continues_with_the_rows_of_an_uninterrupted_one(tmp_path):
+    from uram_sim.bench.recon_offline import OfflineBenchConfig, run_offline_benchmark
+
+    @register_reconstructor("test-global-noise")
+    class GlobalNoise:
+        """Draws from NumPy's and torch's global random states, as MC dropout would."""
+
+        name = "test-global-noise"
+
+        def reconstruct(self, obs):
+            shape = obs.radio.shape
+            mean = 0.4 + 0.05 * np.random.random(shape) + 0.05 * torch.rand(shape).numpy()  # noqa: NPY002
+            return Belief(mean.astype(np.float32), np.full(shape, 0.01, np.float32), np.zeros(shape, np.float32))
+
+    cfg = OfflineBenchConfig(
+        dataset="fixture",
+        reconstructors=("test-global-noise", "idw"),
+        iid_fractions=(0.05,),
+        trajectory_km=(0.5,),
+        geometry_visible=(0.5,),
+        max_maps=3,
+    )
+    quiet = lambda _: None  # noqa: E731
+    whole = run_offline_benchmark(cfg, quiet)
+
+    class Interrupted(Exception):
+        pass
+
+    def stop_after_the_first_field(message):
+        raise Interrupted(message)
+
+    with pytest.raises(Interrupted):
+        run_offline_benchmark(cfg, stop_after_the_first_field, store_dir=tmp_path)
+    assert len((tmp_path / "fields.jsonl").read_text().splitlines()) == 1
+    resumed = run_offline_benchmark(cfg, quiet, store_dir=tmp_path)
+
+    def scores(rows):  # as JSON text, where NaN (the Spearman of a constant U) equals NaN
+        return [json.dumps({k: v for k, v in r.items() if k not in ("latency_ms", "machine_gflops")}) for r in rows]
+
+    assert len(resumed) == len(whole) == 3 * 2 * 2 and scores(resumed) == scores(whole)
+    # a field's rows do not depend on the others benchmarked beside it
+    alone = run_offline_benchmark(replace(cfg, reconstructors=("test-global-noise",)), quiet)
+    assert scores(alone) == [r for r in scores(whole) if '"reconstructor": "test-global-noise"' in r]
+    with pytest.raises(ValueError, match=r"other settings \(config: iid_fractions\).*another --out-dir"):
+        run_offline_benchmark(replace(cfg, iid_fractions=(0.1,)), quiet, store_dir=tmp_path)
 
 
 def test_gp_dkl_pretrains_and_conditions_on_samples(tmp_path, fixture_maps):

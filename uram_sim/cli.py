@@ -388,7 +388,7 @@ def cmd_bench_recon(args: argparse.Namespace) -> None:
         latency_repeats=args.latency_repeats,
         **settings,
     )
-    rows = run_offline_benchmark(cfg)
+    rows = run_offline_benchmark(cfg, store_dir=args.out_dir)
     print(markdown_table(summarize(rows)))
     heights = grid_from_doc(load_manifest(dataset_dir(args.dataset))["grid"]).layer_heights_m
     for path in write_outputs(rows, args.out_dir, heights):
@@ -651,7 +651,11 @@ def build_parser() -> argparse.ArgumentParser:
         default=1,
         help="timed calls per field and setting; the latency is their median (the scores stay those of one call)",
     )
-    brec.add_argument("--out-dir", default="bench-recon")
+    brec.add_argument(
+        "--out-dir",
+        default="bench-recon",
+        help="reports, and fields.jsonl with each finished field: a rerun with the same settings continues it",
+    )
     brec.set_defaults(func=cmd_bench_recon)
 
     benv = bench.add_parser("env", help="decision steps/s per flight mode and where the time goes")

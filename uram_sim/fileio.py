@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import json
 import os
 import tempfile
 from collections.abc import Iterator, Mapping, Sequence
@@ -98,3 +99,41 @@ def write_table_report(
     text = "\n".join(summary_lines)
     atomic_write_text(out / "summary.md", text + "\n")
     print(text)
+
+
+class JsonLinesStore:
+    """A ``.jsonl`` file of results: one JSON object per finished unit of work (an episode, a
+    benchmark field), appended and fsynced, so a crash loses at most the unit in progress."""
+
+    def __init__(self, path: str | os.PathLike[str]) -> None:
+        self.path = Path(path)
+
+    def rows(self) -> list[dict[str, Any]]:
+        """The stored objects; a torn last line (a crash mid-write) is dropped."""
+        if not self.path.is_file():
+            return []
+        rows = []
+        lines = self.path.read_text(encoding="utf-8").splitlines()
+        for i, line in enumerate(lines):
+            try:
+                rows.append(json.loads(line))
+            except json.JSONDecodeError:
+                if i != len(lines) - 1:
+                    raise ValueError(
+                        f"{self.path}: line {i + 1} is not JSON; the store is damaged (delete the line to continue)"
+                    ) from None
+        return rows
+
+    def repair(self) -> None:
+        """Drop a torn last line (a crash mid-write), so that appending continues a clean store."""
+        text = self.path.read_text(encoding="utf-8") if self.path.is_file() else ""
+        if text and not text.endswith("\n"):
+            atomic_write_text(self.path, text[: text.rfind("\n") + 1])
+
+    def append(self, row: dict[str, Any]) -> None:
+        """Add one object (call :meth:`repair` once before a run appends)."""
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        with self.path.open("a", encoding="utf-8") as f:
+            f.write(json.dumps(row) + "\n")
+            f.flush()
+            os.fsync(f.fileno())

@@ -28,7 +28,6 @@ import hashlib
 import io
 import json
 import math
-import os
 import time
 from collections import defaultdict
 from collections.abc import Iterable
@@ -42,7 +41,7 @@ from tqdm import tqdm
 from uram_sim.bench.paired import ci95, paired_differences
 from uram_sim.envs.radio_mapping import RadioMappingConfig, RadioMappingEnv, scene_config
 from uram_sim.envs.rollout import run_episode
-from uram_sim.fileio import atomic_write_bytes, atomic_write_csv, atomic_write_text
+from uram_sim.fileio import JsonLinesStore, atomic_write_bytes, atomic_write_csv, atomic_write_text
 from uram_sim.parallel import run_tasks
 from uram_sim.planning.planners import PLANNERS, make_planner
 from uram_sim.radio.dataset import dataset_dir, load_manifest
@@ -170,43 +169,6 @@ def plan_tasks(cfg: ClosedLoopConfig) -> list[Task]:
 
 
 # --- the resumable store ------------------------------------------------------------------
-
-
-class EpisodeStore:
-    """``episodes.jsonl``: one JSON object per finished episode, appended and fsynced."""
-
-    def __init__(self, path: str | os.PathLike[str]) -> None:
-        self.path = Path(path)
-
-    def rows(self) -> list[dict[str, Any]]:
-        """The finished episodes; a torn last line (a crash mid-write) is dropped."""
-        if not self.path.is_file():
-            return []
-        rows = []
-        lines = self.path.read_text(encoding="utf-8").splitlines()
-        for i, line in enumerate(lines):
-            try:
-                rows.append(json.loads(line))
-            except json.JSONDecodeError:
-                if i != len(lines) - 1:
-                    raise ValueError(
-                        f"{self.path}: line {i + 1} is not JSON; the store is damaged (delete the line to continue)"
-                    ) from None
-        return rows
-
-    def repair(self) -> None:
-        """Drop a torn last line (a crash mid-write), so that appending continues a clean store."""
-        text = self.path.read_text(encoding="utf-8") if self.path.is_file() else ""
-        if text and not text.endswith("\n"):
-            atomic_write_text(self.path, text[: text.rfind("\n") + 1])
-
-    def append(self, row: dict[str, Any]) -> None:
-        """Add one finished episode (call :meth:`repair` once before a run appends)."""
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        with self.path.open("a", encoding="utf-8") as f:
-            f.write(json.dumps(row) + "\n")
-            f.flush()
-            os.fsync(f.fileno())
 
 
 # --- one episode in a worker ----------------------------------------------------------------
@@ -353,7 +315,7 @@ def run_closed_loop(cfg: ClosedLoopConfig, progress: bool = True) -> dict[str, A
     """
     out = Path(cfg.out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    store = EpisodeStore(out / "episodes.jsonl")
+    store = JsonLinesStore(out / "episodes.jsonl")
     store.repair()
     tasks = plan_tasks(cfg)
     env = replace(cfg.env, dataset=cfg.dataset)

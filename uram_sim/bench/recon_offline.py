@@ -2,7 +2,8 @@
 
 Every test-split field (the RL and evaluation scenes, every transmitter built) is observed
 through each radio mask — i.i.d. at 0.5, 1, 2, 5 % of the valid cells, and flight-shaped
-(random polylines of 1, 2, 4 km flown at 10 Hz and 10 m/s) — with 2 dB scanner noise, and
+(random polylines of exactly 1, 2, 4 km flown at 10 Hz and 10 m/s, clear of the buildings:
+:func:`~uram_sim.recon.masks.flight_path`) — with 2 dB scanner noise, and
 with 0, 50 or 100 % of the height map visible (block-wise, as in training). For each
 reconstructor and setting the benchmark records RMSE over the valid cells of all layers
 (normalised and dB; no-ray cells count at the 150 dB clip) and per layer, calibration
@@ -12,17 +13,24 @@ of one belief update (the median of ``latency_repeats`` timed calls), beside the
 float32 matrix-product throughput read before each field
 (:func:`~uram_sim.bench.machine.gemm_gflops`), so that latencies measured on machines
 of different speed can be told apart.
+
+Each field draws from seeds of its own, and with an output folder its rows are stored as
+soon as it is done, so an interrupted run continues where it stopped
+(:func:`run_offline_benchmark`).
 """
 
 from __future__ import annotations
 
 import copy
+import hashlib
 import io
+import json
 import random
 import time
+import zlib
 from collections import defaultdict
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -31,12 +39,14 @@ from scipy import stats as sps
 
 from uram_sim.bench.machine import gemm_gflops
 from uram_sim.bench.paired import paired_differences
-from uram_sim.fileio import atomic_write_bytes, atomic_write_csv, atomic_write_text
+from uram_sim.fileio import JsonLinesStore, atomic_write_bytes, atomic_write_csv, atomic_write_text
 from uram_sim.radio.field import CLIP_DB
 from uram_sim.recon.belief import Observation, calibration_error, interval_coverage
 from uram_sim.recon.masks import block_geometry_mask, iid_radio_mask, scanner_readings, trajectory_radio_mask
-from uram_sim.recon.registry import make_reconstructor
+from uram_sim.recon.registry import RECONSTRUCTORS, make_reconstructor, reconstructor_weights_file
 from uram_sim.recon.train import MapSet, load_maps
+from uram_sim.registry import source_digest
+from uram_sim.settings import changed_settings
 
 
 @dataclass(frozen=True)
@@ -151,7 +161,7 @@ def observe_field(
     if kind == "iid":
         mask = iid_radio_mask(valid, amount, rng)
     else:
-        mask = trajectory_radio_mask(valid, grid, 1.0, rng, max_length_m=amount * 1000.0)
+        mask = trajectory_radio_mask(valid, grid, 1.0, rng, max_length_m=amount * 1000.0, height_m=height)
     values = scanner_readings(truth, cfg.noise_db, rng, cfg.floor_gain_db)
     if 0 < geo_share < 1:
         geo = block_geometry_mask(grid.shape, 5, geo_share, rng)
@@ -211,28 +221,55 @@ def timed_calls(reconstructor: Any, observation: Observation, calls: int) -> lis
     return seconds
 
 
-def run_offline_benchmark(cfg: OfflineBenchConfig, progress: Callable[[str], None] = print) -> list[dict[str, Any]]:
-    """One row per (field, setting, reconstructor)."""
+def run_offline_benchmark(
+    cfg: OfflineBenchConfig, progress: Callable[[str], None] = print, store_dir: str | Path | None = None
+) -> list[dict[str, Any]]:
+    """One row per (field, setting, reconstructor).
+
+    Every field draws its masks and noise from a seed of its own, and every reconstructor's
+    call on it starts from one too (:func:`call_seed`), so a field's rows do not depend on
+    which fields or reconstructors ran before it. With ``store_dir``, each finished field's
+    rows are appended to ``store_dir/fields.jsonl`` at once, and a run that finds them there
+    (made under the same settings, weights and code: ``fields.stamp.json``) continues after
+    them with the rows an uninterrupted run gives (latencies aside).
+
+    Raises:
+        ValueError: ``store_dir`` holds fields of a run with other settings, weights or code.
+    """
     maps, grid = load_maps(cfg.dataset, splits=("rl", "eval"))
     picked = benchmark_fields(len(maps.target), cfg.max_maps)
     recs = {name: make_reconstructor(name) for name in cfg.reconstructors}
-    rows = []
+    store = None
+    done_rows: dict[int, list[dict[str, Any]]] = {}
+    if store_dir is not None:
+        store = JsonLinesStore(Path(store_dir) / "fields.jsonl")
+        _check_store_stamp(Path(store_dir), benchmark_stamp(cfg), bool(store.rows()))
+        store.repair()
+        done_rows = {int(f["field"]): f["rows"] for f in store.rows()}
+        if done_rows:
+            progress(f"offline benchmark: {len(done_rows)} of {len(picked)} fields already in {store.path}")
 
     warm_up(recs.values(), maps, grid, picked[0], cfg)
     twins = {name: timing_twin(name, rec) for name, rec in recs.items()} if cfg.latency_repeats > 1 else {}
-    rng = np.random.default_rng(cfg.seed)
+    rows = []
     for done, i in enumerate(picked, start=1):
+        if i in done_rows:
+            rows += done_rows[i]
+            continue
+        field_rows = []
         truth, valid = maps.target[i], maps.valid[i]
+        rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, i]))
         machine_gflops = gemm_gflops()
-        for kind, amount, geo_share in _settings(cfg):
+        for k, (kind, amount, geo_share) in enumerate(_settings(cfg)):
             obs, mask = observe_field(maps, grid, i, (kind, amount, geo_share), cfg, rng)
             for name, rec in recs.items():
+                seed_reconstructor(rec, call_seed(cfg.seed, i, k, name))
                 belief, first_s = timed_update(rec, obs)
                 seconds = [first_s]
                 if name in twins:
                     seconds += timed_calls(twins[name], obs, cfg.latency_repeats - 1)
                 m = belief_metrics(belief.mean, belief.uncertainty, truth, valid)
-                rows.append(
+                field_rows.append(
                     {
                         "map": i,
                         "scene": maps.scene[i],
@@ -246,8 +283,68 @@ def run_offline_benchmark(cfg: OfflineBenchConfig, progress: Callable[[str], Non
                         **m,
                     }
                 )
+        if store is not None:
+            store.append({"field": i, "rows": field_rows})
+        rows += field_rows
         progress(f"offline benchmark: field {done}/{len(picked)}")
     return rows
+
+
+def call_seed(seed: int, field: int, setting: int, reconstructor: str) -> int:
+    """The seed a reconstructor's call starts from: of the benchmark's seed, the field's index,
+    the setting's index and the reconstructor's name (not its place in the list)."""
+    key = zlib.crc32(reconstructor.encode())
+    return int(np.random.SeedSequence([seed, field, setting, key]).generate_state(1)[0])
+
+
+def seed_reconstructor(reconstructor: Any, seed: int) -> None:
+    """Start Python's, NumPy's and torch's global random states from ``seed``, and the
+    reconstructor's own through its ``seed(int)`` method where it has one (the Bayesian UNet's
+    MC-dropout masks). A reconstructor with a random state of its own and no such method is
+    scored as it is, so its rows depend on the calls before."""
+    import torch
+
+    random.seed(seed)
+    np.random.seed(seed % 2**32)  # noqa: NPY002  (a user's reconstructor may draw from it)
+    torch.manual_seed(seed)
+    own = getattr(reconstructor, "seed", None)
+    if callable(own):
+        own(seed)
+
+
+def benchmark_stamp(cfg: OfflineBenchConfig) -> dict[str, Any]:
+    """What a stored field's rows were made under: the settings, each reconstructor's weights
+    (SHA-256) and code (:meth:`~uram_sim.registry.Registry.code_digest`), and the code of the
+    benchmark and its masks."""
+    parts = {}
+    for name in cfg.reconstructors:
+        weights = reconstructor_weights_file(name)
+        parts[name] = {
+            "code": RECONSTRUCTORS.code_digest(name),
+            "weights": hashlib.sha256(weights.read_bytes()).hexdigest() if weights and weights.is_file() else None,
+        }
+    config = json.loads(json.dumps(asdict(cfg)))  # the types the file holds
+    return {
+        "config": config,
+        "reconstructors": parts,
+        "benchmark_code": source_digest(__name__, skip=(RECONSTRUCTORS.loader,)),
+    }
+
+
+def _check_store_stamp(store_dir: Path, stamp: dict[str, Any], has_fields: bool) -> None:
+    """Write the stamp for a new store; refuse to add to one made under another."""
+    path = store_dir / "fields.stamp.json"
+    if has_fields and path.is_file():
+        before = json.loads(path.read_text(encoding="utf-8"))
+        changed = changed_settings(before, stamp)
+        if changed:
+            detail = [f"{k}: " + ", ".join(changed_settings(before.get(k, {}), stamp.get(k, {}))) for k in changed]
+            raise ValueError(
+                f"{store_dir}/fields.jsonl holds fields benchmarked under other settings ({'; '.join(detail)}); "
+                f"give this run another --out-dir, or delete {store_dir}/fields.jsonl to benchmark every field again"
+            )
+        return
+    atomic_write_text(path, json.dumps(stamp, indent=1) + "\n")
 
 
 def summarize(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:

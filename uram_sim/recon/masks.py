@@ -32,44 +32,97 @@ def iid_radio_mask(valid: np.ndarray, keep: float, rng: np.random.Generator) -> 
     return valid & (rng.random(valid.shape) < keep)
 
 
-def flight_legs(
-    valid: np.ndarray,
+def flight_path(
     grid: GridSpec,
     rng: np.random.Generator,
     step_m: float = 1.0,
     segment_m: tuple[float, float] = (20.0, 80.0),
-    layer_tolerance_m: float = 5.0,
     max_length_m: float = 20_000.0,
+    height_m: np.ndarray | None = None,
+    clearance_m: float = 2.0,
+    tries_per_leg: int = 50,
 ) -> Iterator[np.ndarray]:
-    """The cells a random flight observes, one straight leg at a time, in the order flown.
+    """A random flight over the scene, one straight leg at a time: each leg's samples ``(n, 3)``
+    [m], from its start to its end, every ``step_m`` or less (10 Hz at 10 m/s).
 
-    The flight is a polyline of straight legs between random points of the scene at random
-    altitudes between the lowest and highest layer; it is sampled every ``step_m`` (10 Hz at
-    10 m/s) and each sample marks the cell below it on its nearest layer (within
-    ``layer_tolerance_m``). Samples inside buildings are dropped. Each leg yields its cells
-    ``(n, 3)`` as (layer, row, col), repeats included; the flight ends after ``max_length_m``
-    or when the caller stops. Draws from ``rng`` leg by leg, as the legs are asked for.
+    The legs are ``segment_m`` long in the plane, between random points of the scene at random
+    altitudes between the lowest and highest layer. The flight ends when the caller stops or
+    after exactly ``max_length_m``: its last leg is cut there. With ``height_m``, the scene's
+    height map ``(H, W)`` [m], it keeps out of the buildings as a drone must: its start and
+    each leg are drawn again (up to ``tries_per_leg`` times) until every sample is at least
+    ``clearance_m`` above the top of its cell, and a flight that finds no such leg ends where
+    it is. Draws from ``rng`` leg by leg, as the legs are asked for.
+
+    Raises:
+        ValueError: ``height_m`` leaves no start point clear of the buildings.
     """
     x0, y0, x1, y1 = grid.extent_m
-    heights = np.asarray(grid.layer_heights_m)
-    p = np.array([rng.uniform(x0, x1), rng.uniform(y0, y1), rng.uniform(heights.min(), heights.max())])
+    low, high = float(min(grid.layer_heights_m)), float(max(grid.layer_heights_m))
+
+    def clear(pts: np.ndarray) -> bool:
+        if height_m is None:
+            return True
+        row, col = _cells_below(pts, grid)
+        return bool(np.all(pts[:, 2] >= height_m[row, col] + clearance_m))
+
+    for _ in range(tries_per_leg):
+        p = np.array([rng.uniform(x0, x1), rng.uniform(y0, y1), rng.uniform(low, high)])
+        if clear(p[None]):
+            break
+    else:
+        raise ValueError(
+            f"no start clear of the buildings in {tries_per_leg} draws: the height map stands "
+            f"within clearance_m={clearance_m} of the top layer ({high} m) almost everywhere"
+        )
     flown = 0.0
     while flown < max_length_m:
-        heading = rng.uniform(0, 2 * math.pi)
-        length = rng.uniform(*segment_m)
-        q = p + length * np.array([math.cos(heading), math.sin(heading), 0.0])
-        q[0], q[1] = np.clip(q[0], x0 + 1e-3, x1 - 1e-3), np.clip(q[1], y0 + 1e-3, y1 - 1e-3)
-        q[2] = rng.uniform(heights.min(), heights.max())
-        n = max(2, int(np.linalg.norm(q - p) / step_m))
-        pts = p + (q - p) * np.linspace(0, 1, n)[:, None]
+        for _ in range(tries_per_leg):
+            heading = rng.uniform(0, 2 * math.pi)
+            length = rng.uniform(*segment_m)
+            q = p + length * np.array([math.cos(heading), math.sin(heading), 0.0])
+            q[0], q[1] = np.clip(q[0], x0 + 1e-3, x1 - 1e-3), np.clip(q[1], y0 + 1e-3, y1 - 1e-3)
+            q[2] = rng.uniform(low, high)
+            leg_m = float(np.linalg.norm(q - p))
+            if leg_m > max_length_m - flown:  # the last leg ends at the flight's length
+                q = p + (q - p) * ((max_length_m - flown) / leg_m)
+                leg_m = max_length_m - flown
+            pts = p + (q - p) * np.linspace(0, 1, max(2, math.ceil(leg_m / step_m) + 1))[:, None]
+            if clear(pts):
+                break
+        else:
+            return  # boxed in: no leg from here keeps clear of the buildings
+        flown += leg_m
+        p = q
+        yield pts
+
+
+def flight_legs(
+    valid: np.ndarray,
+    grid: GridSpec,
+    rng: np.random.Generator,
+    layer_tolerance_m: float = 5.0,
+    **flight: Any,
+) -> Iterator[np.ndarray]:
+    """The cells a random flight (:func:`flight_path`, with ``flight`` its settings) observes,
+    one straight leg at a time, in the order flown: each sample marks the cell below it on its
+    nearest layer (within ``layer_tolerance_m``), and samples outside the valid cells (inside
+    buildings) are dropped. Each leg yields its cells ``(n, 3)`` as (layer, row, col), repeats
+    included."""
+    heights = np.asarray(grid.layer_heights_m)
+    for pts in flight_path(grid, rng, **flight):
         layer = np.argmin(np.abs(pts[:, 2:3] - heights[None]), axis=1)
         near = np.abs(pts[:, 2] - heights[layer]) <= layer_tolerance_m
-        col = np.clip(((pts[:, 0] - x0) / grid.cell_m).astype(int), 0, grid.shape[1] - 1)
-        row = np.clip(((pts[:, 1] - y0) / grid.cell_m).astype(int), 0, grid.shape[0] - 1)
+        row, col = _cells_below(pts, grid)
         cells = np.stack([layer[near], row[near], col[near]], axis=1)
-        flown += float(np.linalg.norm(q - p))
-        p = q
         yield cells[valid[cells[:, 0], cells[:, 1], cells[:, 2]]]
+
+
+def _cells_below(pts: np.ndarray, grid: GridSpec) -> tuple[np.ndarray, np.ndarray]:
+    """Row and column of the cell under each point ``(n, 3)`` [m]."""
+    x0, y0 = grid.extent_m[:2]
+    col = np.clip(((pts[:, 0] - x0) / grid.cell_m).astype(int), 0, grid.shape[1] - 1)
+    row = np.clip(((pts[:, 1] - y0) / grid.cell_m).astype(int), 0, grid.shape[0] - 1)
+    return row, col
 
 
 def flight_prefix_masks(
