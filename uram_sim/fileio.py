@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import functools
+import hashlib
 import json
 import os
 import tempfile
@@ -137,3 +139,20 @@ class JsonLinesStore:
             f.write(json.dumps(row) + "\n")
             f.flush()
             os.fsync(f.fileno())
+
+
+def file_sha256(path: str | os.PathLike[str]) -> str:
+    """SHA-256 of a file's bytes (hex), cached by path, modification time and size, so a file
+    rewritten during a run is hashed again and an unchanged one only once."""
+    p = Path(path)
+    stat = p.stat()
+    return _cached_sha256(p.resolve(), stat.st_mtime_ns, stat.st_size)
+
+
+@functools.lru_cache(maxsize=64)
+def _cached_sha256(path: Path, mtime_ns: int, size: int) -> str:
+    digest = hashlib.sha256()
+    with path.open("rb") as f:  # in blocks: a dataset shard need not fit in memory twice
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()

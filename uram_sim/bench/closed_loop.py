@@ -23,8 +23,6 @@ from that store at the end:
 
 from __future__ import annotations
 
-import functools
-import hashlib
 import io
 import json
 import math
@@ -41,7 +39,7 @@ from tqdm import tqdm
 from uram_sim.bench.paired import ci95, paired_differences
 from uram_sim.envs.radio_mapping import RadioMappingConfig, RadioMappingEnv, scene_config
 from uram_sim.envs.rollout import run_episode
-from uram_sim.fileio import JsonLinesStore, atomic_write_bytes, atomic_write_csv, atomic_write_text
+from uram_sim.fileio import JsonLinesStore, atomic_write_bytes, atomic_write_csv, atomic_write_text, file_sha256
 from uram_sim.parallel import run_tasks
 from uram_sim.planning.planners import PLANNERS, make_planner
 from uram_sim.radio.dataset import dataset_dir, load_manifest
@@ -235,7 +233,7 @@ def task_provenance(
         if not path.is_file():
             part = task.reconstructor if role == "reconstructor" else task.planner
             raise FileNotFoundError(f"{part!r}: no weights at {path}; train them or fix the path")
-        digests[role] = _file_sha256(path)
+        digests[role] = file_sha256(path)
     code = {} if code is None else code
     for role, registry, name in (
         ("reconstructor", RECONSTRUCTORS, task.reconstructor),
@@ -256,17 +254,6 @@ def environment_code_digest() -> str:
     the flight and the camera). The registries' loaders are not followed, so the parts' own
     code stays in their own digests."""
     return source_digest("uram_sim.envs.rollout", skip=(PLANNERS.loader, RECONSTRUCTORS.loader))
-
-
-def _file_sha256(path: Path) -> str:
-    stat = path.stat()
-    # cached by modification time and size, so a file rewritten during a session is hashed again
-    return _cached_sha256(path.resolve(), stat.st_mtime_ns, stat.st_size)
-
-
-@functools.lru_cache(maxsize=64)
-def _cached_sha256(path: Path, mtime_ns: int, size: int) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
 def _check_stamp(out: Path, stamp: dict[str, Any], has_rows: bool) -> None:

@@ -22,7 +22,6 @@ soon as it is done, so an interrupted run continues where it stopped
 from __future__ import annotations
 
 import copy
-import hashlib
 import io
 import json
 import random
@@ -39,7 +38,7 @@ from scipy import stats as sps
 
 from uram_sim.bench.machine import gemm_gflops
 from uram_sim.bench.paired import paired_differences
-from uram_sim.fileio import JsonLinesStore, atomic_write_bytes, atomic_write_csv, atomic_write_text
+from uram_sim.fileio import JsonLinesStore, atomic_write_bytes, atomic_write_csv, atomic_write_text, file_sha256
 from uram_sim.radio.field import CLIP_DB
 from uram_sim.recon.belief import Observation, calibration_error, interval_coverage
 from uram_sim.recon.masks import block_geometry_mask, iid_radio_mask, scanner_readings, trajectory_radio_mask
@@ -69,9 +68,9 @@ class OfflineBenchConfig:
         latency_repeats: Timed calls per field, setting and reconstructor; a row's latency is
             their median, so a moment of preemption by the host does not count as the
             reconstructor's (single calls of the same S = 10 update ranged from 11.6 to 42 ms
-            within one run on a 2-core VM). The calls after the scored one go to a copy of the reconstructor, with
-            the global random states put back after them, so the beliefs scored are those of
-            a run with one call.
+            within one run on a 2-core VM). The calls after the scored one go to a copy of the
+            reconstructor, and every scored call starts from a seed of its own, so the beliefs
+            scored are those of a run with one call.
     """
 
     dataset: str = "uram-150"
@@ -206,19 +205,9 @@ def timed_update(reconstructor: Any, observation: Observation) -> tuple[Any, flo
 
 
 def timed_calls(reconstructor: Any, observation: Observation, calls: int) -> list[float]:
-    """Seconds of each of ``calls`` belief updates, with Python's, NumPy's and torch's global
-    random states as they were before, so later fields draw as if these calls had not run."""
-    import torch
-
-    # the legacy global NumPy state on purpose: a user's reconstructor may draw from it
-    saved = random.getstate(), np.random.get_state(), torch.get_rng_state()  # noqa: NPY002
-    try:
-        seconds = [timed_update(reconstructor, observation)[1] for _ in range(calls)]
-    finally:
-        random.setstate(saved[0])
-        np.random.set_state(saved[1])  # noqa: NPY002
-        torch.set_rng_state(saved[2])
-    return seconds
+    """Seconds of each of ``calls`` belief updates. They may move the global random states:
+    every scored call starts from a seed of its own (:func:`seed_reconstructor`)."""
+    return [timed_update(reconstructor, observation)[1] for _ in range(calls)]
 
 
 def run_offline_benchmark(
@@ -321,7 +310,7 @@ def benchmark_stamp(cfg: OfflineBenchConfig) -> dict[str, Any]:
         weights = reconstructor_weights_file(name)
         parts[name] = {
             "code": RECONSTRUCTORS.code_digest(name),
-            "weights": hashlib.sha256(weights.read_bytes()).hexdigest() if weights and weights.is_file() else None,
+            "weights": file_sha256(weights) if weights is not None else None,
         }
     config = json.loads(json.dumps(asdict(cfg)))  # the types the file holds
     return {

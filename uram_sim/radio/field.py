@@ -23,7 +23,7 @@ import numpy as np
 from uram_sim.city.grid import GridSpec
 from uram_sim.city.model import City
 from uram_sim.city.raster import rasterize_city
-from uram_sim.fileio import atomic_write_bytes
+from uram_sim.fileio import atomic_write_bytes, file_sha256
 
 SHARD_FORMAT = "uram-sim.radio-shard"
 SHARD_VERSION = 1
@@ -197,15 +197,6 @@ def save_shard(fields: SceneFields, path: str | os.PathLike[str]) -> str:
     return hashlib.sha256(data).hexdigest()
 
 
-def sha256_file(path: str | os.PathLike[str]) -> str:
-    """SHA-256 (hex) of a file."""
-    digest = hashlib.sha256()
-    with Path(path).open("rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
-
-
 def load_shard(path: str | os.PathLike[str], sha256: str | None = None) -> SceneFields:
     """Read a shard, checking its SHA-256 when given.
 
@@ -217,7 +208,7 @@ def load_shard(path: str | os.PathLike[str], sha256: str | None = None) -> Scene
     if not p.is_file():
         raise FieldFileError(f"{p}: no such radio shard")
     if sha256 is not None:
-        actual = sha256_file(p)
+        actual = file_sha256(p)
         if actual != sha256:
             raise FieldFileError(
                 f"{p}: checksum mismatch (expected {sha256[:12]}…, file has {actual[:12]}…): the "
