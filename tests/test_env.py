@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 import uram_sim.envs  # noqa: F401  (registers the env)
-from uram_sim.envs import RadioMappingConfig, RadioMappingEnv
+from uram_sim.envs import RadioMappingConfig, RadioMappingEnv, radio_mapping
 
 
 def _config(**kw):
@@ -168,10 +168,37 @@ def test_an_episode_that_ends_stuck_with_budget_left_is_charged_the_terminal_ter
         env.candidates = Candidates(np.tile(env.position_m, (m, 1)), np.zeros(m, bool))
 
     monkeypatch.setattr(env, "_new_candidates", nowhere_safe)
+
+    def blocked(here, *_):  # and the way back is not known to be safe either
+        return Candidates(np.tile(here, (m, 1)), np.zeros(m, bool))
+
+    monkeypatch.setattr(radio_mapping, "way_back", blocked)
     _, reward, term, _, info = env.step(action)
     assert term and info["stuck"] and env.budget_left_m > 0
     assert reward == pytest.approx(-env.config.reward_beta * env.sigma / env.sigma0)
     assert info["looks_again"] == 1  # it looked once more before giving up
+    assert info["ways_back"] == 0  # and the way back was blocked
+
+
+def test_a_drone_that_finds_no_way_on_is_offered_the_way_back(monkeypatch):
+    from uram_sim.planning.prm import Candidates
+
+    env = RadioMappingEnv(_config())
+    env.reset(seed=4)
+    came_from = env.position_m
+    action = int(np.flatnonzero(env.candidates.valid)[0])
+    m = len(env.candidates.valid)
+
+    def nowhere_safe() -> None:  # the PRM finds no safe candidate after this step
+        env.candidates = Candidates(np.tile(env.position_m, (m, 1)), np.zeros(m, bool))
+
+    monkeypatch.setattr(env, "_new_candidates", nowhere_safe)
+    _, _, term, _, info = env.step(action)
+    assert not term and not info["stuck"] and info["looks_again"] == 1 and info["ways_back"] == 1
+    assert env.candidates.valid.tolist() == [True] + [False] * (m - 1)
+    assert np.array_equal(env.candidates.points_m[0], came_from)
+    _, _, _, _, info = env.step(0)
+    assert np.linalg.norm(env.position_m - came_from) < 0.5 and info["distance_m"] > 0
 
 
 def test_a_drone_that_runs_out_of_candidates_looks_again_before_it_gives_up(monkeypatch):

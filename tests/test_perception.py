@@ -130,6 +130,31 @@ def test_space_above_a_wall_hit_stays_unknown():
     assert occ.segments_are_free(near_wall, targets, 1.5, escape_m=4.0).tolist() == [True, False]
 
 
+def test_where_the_drone_has_been_is_free_unless_an_obstacle_was_seen_there():
+    city = City("tower", (0, 0, 100, 100), (Building("tower", box(55, 30, 75, 70), height_m=60),))
+    scene = compile_scene(city)
+    sim = DroneSim(scene, camera=RayCastDepthCamera(scene, scene.config.camera))
+    sim.reset((40, 50, 20))
+    occ = OccupancyMap(VoxelGrid.covering(city.extent_m, 80.0))
+    occ.fuse(sim.camera.capture(sim.data, 0.0), range_m=150)
+    g = occ.grid
+
+    def state_at(p):
+        i = np.floor((np.asarray(p, float) - g.origin_m) / g.voxel_m).astype(int)
+        return occ.state[tuple(i)]
+
+    iz = np.flatnonzero(occ.state[int(55.5 / g.voxel_m), int(50 / g.voxel_m)] == OCCUPIED)[0]
+    wall = (55.5, 50.0, (iz + 0.5) * g.voxel_m)  # a voxel of the wall face
+    assert state_at((65.0, 50.0, 40.0)) == UNKNOWN and state_at(wall) == OCCUPIED  # above the wall hits
+    # a path sampled far apart (two points 30 m apart) frees every voxel between them
+    occ.mark_visited(np.array([[65.0, 20.0, 40.0], [65.0, 50.0, 40.0]]))
+    for y in np.arange(20.0, 50.0, 1.0):
+        assert state_at((65.0, y, 40.0)) == FREE
+    assert state_at((65.0, 50.0, 44.0)) == UNKNOWN  # only where the centre passed
+    occ.mark_visited(np.array([wall]))
+    assert state_at(wall) == OCCUPIED  # occupied wins (rule 3)
+
+
 def test_accepted_segments_in_a_dense_tile_never_crash():
     from uram_sim.bench.flight_checks import safety
 

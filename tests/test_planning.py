@@ -7,7 +7,7 @@ from shapely.geometry import box
 from uram_sim.city import Building, City, GridSpec
 from uram_sim.mapping.occupancy import OccupancyMap, VoxelGrid
 from uram_sim.planning.planners import PlannerInput, make_planner
-from uram_sim.planning.prm import PRMConfig, sample_candidates
+from uram_sim.planning.prm import PRMConfig, sample_candidates, way_back
 from uram_sim.sim.camera import RayCastDepthCamera
 from uram_sim.sim.flight import DroneSim
 from uram_sim.sim.scene import compile_scene
@@ -148,3 +148,23 @@ def test_rows_the_uniform_draws_miss_are_filled_from_the_known_safe_voxels(seen_
     assert (d <= 50 + 1e-9).all() and (d >= 5).all() and ((p[:, 2] >= 10) & (p[:, 2] <= 40)).all()
     assert occ.segments_are_free(np.broadcast_to(pos, p.shape), p, 1.5, 4.0).all()
     assert len(np.unique(p.round(6), axis=0)) == 16
+
+
+def test_the_way_back_passes_where_the_check_from_its_far_end_let_the_drone_leave():
+    # free space is a tube around the flown segment, only one voxel wide at the point the
+    # drone left from: it could leave (within the escape distance) but not arrive there
+    occ = OccupancyMap(VoxelGrid.covering((0, 0, 100, 100), 60.0))
+    back, here = np.array([20.0, 51.0, 21.0]), np.array([44.0, 51.0, 21.0])
+    offsets = [(dy, dz) for dy in (-4.0, -2.0, 0.0, 2.0, 4.0) for dz in (-4.0, -2.0, 0.0, 2.0, 4.0)]
+    for dy, dz in offsets:
+        occ.mark_visited(np.array([[back[0] + 3.0, back[1] + dy, back[2] + dz], [60.0, back[1] + dy, back[2] + dz]]))
+    occ.mark_visited(np.array([back, back + np.array([4.0, 0.0, 0.0])]))
+    cfg = PRMConfig()
+    assert occ.segments_are_free(back[None], here[None], cfg.margin_m, cfg.escape_m)[0]  # the way it came
+    assert not occ.segments_are_free(here[None], back[None], cfg.margin_m, cfg.escape_m)[0]  # reversed
+    c = way_back(here, back, occ, cfg)
+    assert c.valid.tolist() == [True] + [False] * (cfg.candidates - 1)
+    assert np.array_equal(c.points_m[0], back) and np.allclose(c.points_m[1:], here)
+    # a way back through space not known free is not offered
+    nothing = way_back(here, back, OccupancyMap(occ.grid), cfg)
+    assert not nothing.valid.any()

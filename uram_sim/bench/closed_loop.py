@@ -378,6 +378,7 @@ def summarize(rows: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
                 "crashes": int(sum(r["crashed"] for r in rs)),
                 "stuck": int(sum(r["stuck"] for r in rs)),
                 "looks_again": int(sum(r.get("looks_again", 0) for r in rs)),
+                "ways_back": int(sum(r.get("ways_back", 0) for r in rs)),
                 "distance_m_avg": float(np.mean([r["distance_m"] for r in rs])),
                 "distance_m_max": float(np.max([r["distance_m"] for r in rs])),
                 "steps_avg": float(np.mean([r["steps"] for r in rs])),

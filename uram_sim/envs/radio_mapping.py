@@ -20,7 +20,7 @@ from uram_sim.mapping.measurements import rasterize_measurements
 from uram_sim.mapping.occupancy import OccupancyMap, VoxelGrid
 from uram_sim.mapping.surfaces import frame_surfaces
 from uram_sim.planning.planners import PlannerInput
-from uram_sim.planning.prm import PRMConfig, sample_candidates
+from uram_sim.planning.prm import PRMConfig, sample_candidates, way_back
 from uram_sim.radio.dataset import dataset_dir, load_manifest, start_position
 from uram_sim.radio.field import CLIP_DB, grid_from_doc, load_shard, normalize_gain_db, valid_cells
 from uram_sim.radio.scanner import Measurements, ScannerConfig, SpectrumScanner
@@ -151,7 +151,8 @@ class RadioMappingEnv(gym.Env):
     no episode exceeds it), on a crash, or when no candidate is valid (``info["stuck"]``; a
     step taken then ends the episode where it is). Before ending stuck the drone takes one
     more depth frame where it is and the candidates are drawn again (``info["looks_again"]``
-    counts these frames). A drawn start whose first view offers no
+    counts these frames); if that shows it no way on either, the point it came from is its
+    one candidate (``info["ways_back"]`` counts these steps). A drawn start whose first view offers no
     valid candidate is drawn again, up to 10 times.
 
     ## Arguments
@@ -265,7 +266,10 @@ class RadioMappingEnv(gym.Env):
         self.budget_left_m = self.config.budget_km * 1000.0
         self.flown_m, self.steps, self.crashed = 0.0, 0, False
         self.looks_again = 0  # depth frames taken because the candidates ran out
+        self.ways_back = 0  # decision steps whose one candidate was the point the drone came from
+        self.came_from_m: np.ndarray | None = None
         self.last_trajectory = Trajectory.empty()
+        self.occupancy.mark_visited(start[None])
         self._fuse([self._sim.look()])
         self._new_candidates()
 
@@ -304,6 +308,7 @@ class RadioMappingEnv(gym.Env):
         self.timings["flight"] += (t1 - t0) - (sim.camera_seconds - cam0)
         traj = _cut(traj, self.budget_left_m)
         self.last_trajectory = traj
+        self.came_from_m = start
         flown = traj.distance_m
         self.flown_m += flown
         self.budget_left_m = max(0.0, self.budget_left_m - flown)
@@ -311,6 +316,7 @@ class RadioMappingEnv(gym.Env):
             self.budget_left_m = 0.0
         self.samples.append(self.scanner.sample(traj.t_s, traj.pos_m))
         t2 = time.perf_counter()
+        self.occupancy.mark_visited(traj.pos_m)
         self._fuse(frames)
         t3 = time.perf_counter()
         prev = self.sigma
@@ -329,6 +335,9 @@ class RadioMappingEnv(gym.Env):
         self.timings["prm"] += time.perf_counter() - t5
         if not exhausted and not self.candidates.valid.any():
             self._look_again()
+        if not exhausted and not self.candidates.valid.any():
+            self.candidates = way_back(self._sim.position_m, self.came_from_m, self.occupancy, self.prm)
+            self.ways_back += int(self.candidates.valid.any())
         stuck = not exhausted and not self.candidates.valid.any()
         if exhausted or stuck:
             reward = self._final_reward()
@@ -464,6 +473,7 @@ class RadioMappingEnv(gym.Env):
             "budget_left_m": self.budget_left_m,
             "steps": self.steps,
             "looks_again": self.looks_again,
+            "ways_back": self.ways_back,
             "crashed": self.crashed,
             "scene": self.scene.entry["id"],
             **extra,

@@ -64,6 +64,7 @@ class EpisodeResult:
         crashed: The drone hit a building; ``stuck``: no candidate was valid before the budget ran out.
         wall_s: Wall time of the episode [s].
         looks_again: Depth frames taken because the candidates had run out (see the env).
+        ways_back: Steps whose one candidate was the point the drone came from (see the env).
         rmse_per_step: RMSE after each decision step, from step 0 (before flying).
         sigma_per_step: Σ after each decision step, from step 0.
         distance_per_step_m: Flown distance after each decision step, from step 0 [m].
@@ -90,6 +91,7 @@ class EpisodeResult:
     stuck: bool
     wall_s: float
     looks_again: int = 0
+    ways_back: int = 0
     rmse_per_step: list[float] = field(default_factory=list)
     sigma_per_step: list[float] = field(default_factory=list)
     distance_per_step_m: list[float] = field(default_factory=list)
@@ -179,6 +181,7 @@ def run_episode(
         stuck=stuck,
         wall_s=time.perf_counter() - t0,
         looks_again=int(info["looks_again"]),
+        ways_back=int(info["ways_back"]),
         rmse_per_step=rmse,
         sigma_per_step=sigma,
         distance_per_step_m=dist,

@@ -1,6 +1,6 @@
 """3D occupancy: voxels unknown / free / occupied, fused from depth frames.
 
-Three rules, each safe on its own:
+Four rules, each safe on its own:
 
 1. **Ray carving.** The space a depth ray crossed before its hit is free; the voxel of the
    hit is occupied. A ray with no return within range frees its whole length.
@@ -12,6 +12,11 @@ Three rules, each safe on its own:
    unknown.
 3. **Occupied wins.** Evidence of an obstacle is never overwritten by evidence of free
    space, so a voxel that holds both a roof edge and ground is occupied.
+4. **Where the drone has been is free.** The voxels its centre passed through are free
+   evidence (:meth:`OccupancyMap.mark_visited`). A nadir camera does not see the space
+   around itself, and rule 2 withdraws a column's free space when a wall is seen in it, so
+   without this a drone could stand in a voxel its map calls unknown and find no way out,
+   not even back the way it came.
 
 A segment is flyable only if every voxel within the safety margin of every point along it
 is known free (unknown counts as blocked).
@@ -166,6 +171,23 @@ class OccupancyMap:
             idx, inside = g.index(np.column_stack([pts[:, :2], np.full(len(pts), floor)]))
             idx, pts = idx[inside], pts[inside]
             np.maximum.at(target, (idx[:, 0], idx[:, 1]), pts[:, 2])
+        self._state = None
+        self._safe_cache.clear()
+
+    def mark_visited(self, path_m: np.ndarray) -> None:
+        """Rule 4: the voxels a path ``(N, 3)`` [m] passes through (its points and points every
+        half voxel of arc length along it) are free, unless an obstacle was seen in them (rule 3)."""
+        path = np.asarray(path_m, float).reshape(-1, 3)
+        if len(path) > 1:
+            arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
+            s = np.arange(0.0, arc[-1], 0.5 * self.grid.voxel_m)
+            between = np.column_stack([np.interp(s, arc, path[:, k]) for k in range(3)])
+            path = np.concatenate([path, between])
+        idx, inside = self.grid.index(path)
+        idx = idx[inside]
+        evidence = self._evidence
+        idx = idx[evidence[idx[:, 0], idx[:, 1], idx[:, 2]] != OCCUPIED]
+        evidence[idx[:, 0], idx[:, 1], idx[:, 2]] = FREE
         self._state = None
         self._safe_cache.clear()
 

@@ -10,6 +10,10 @@ A nadir camera knows little free space around the drone, so the uniform draws ca
 it. Rows they leave unfilled are then drawn among the known-safe voxels in the ball (a
 uniform point inside a voxel whose whole margin is known free), checked the same way. Rows
 that still cannot be filled are marked invalid, never silently replaced.
+
+Where nothing passes at all, :func:`way_back` offers the point the drone has just come
+from. The segment it flew there passed the check from that end, where the escape rule let
+it leave without the margin; checked from the drone's end alone, that part of it fails.
 """
 
 from __future__ import annotations
@@ -138,3 +142,19 @@ def _safe_points(pos: np.ndarray, occupancy: OccupancyMap, cfg: PRMConfig, rng: 
     ]
     idx = idx[rng.permutation(len(idx))[: cfg.candidates * cfg.tries_per_candidate]]
     return origin + (idx + rng.random(idx.shape)) * v
+
+
+def way_back(position_m: np.ndarray, came_from_m: np.ndarray, occupancy: OccupancyMap, config: PRMConfig) -> Candidates:
+    """The point the drone came from as row 0 of ``config.candidates`` rows, valid when the
+    segment back passes the check with the escape rule from both ends: each half is checked
+    from its own end, as the forward check treated the far end (see the module docstring).
+    The other rows are invalid and hold the drone's position."""
+    cfg = config
+    pos, back = np.asarray(position_m, float), np.asarray(came_from_m, float)
+    mid = 0.5 * (pos + back)
+    halves_free = occupancy.segments_are_free(np.stack([pos, back]), np.stack([mid, mid]), cfg.margin_m, cfg.escape_m)
+    points = np.tile(pos, (cfg.candidates, 1))
+    valid = np.zeros(cfg.candidates, bool)
+    if halves_free.all() and np.linalg.norm(back - pos) > 0.0:
+        points[0], valid[0] = back, True
+    return Candidates(points, valid)
