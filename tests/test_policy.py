@@ -79,6 +79,17 @@ def test_ppo_runs_with_the_policy_on_the_env():
     assert np.isfinite(model.logger.name_to_value.get("train/value_loss", 0.0))
 
 
+def test_ppo_config_refuses_training_on_the_scored_or_evaluation_scenes():
+    from uram_sim.envs import RadioMappingConfig
+    from uram_sim.policy.train import PPOConfig
+
+    with pytest.raises(ValueError, match="closed-loop benchmark scores on"):
+        PPOConfig(env=RadioMappingConfig(split="eval"), eval_split="rl")
+    with pytest.raises(ValueError, match="would not be held out"):
+        PPOConfig(env=RadioMappingConfig(split="train"), eval_split="train")
+    assert PPOConfig(env=RadioMappingConfig(split="train"), eval_split="rl").env.split == "train"
+
+
 @pytest.mark.slow
 def test_train_policy_writes_the_agent_and_resumes(tmp_path):
     from uram_sim.envs import RadioMappingConfig

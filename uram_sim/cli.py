@@ -467,7 +467,7 @@ def cmd_train_policy(args: argparse.Namespace) -> None:
 
     env = RadioMappingConfig(
         dataset=args.dataset,
-        split="rl",
+        split=args.split,
         budget_km=args.budget_km,
         reconstructor=args.reconstructor,
         flight_mode=args.flight_mode,
@@ -800,6 +800,13 @@ def build_parser() -> argparse.ArgumentParser:
     tpol.add_argument("--envs", type=int, default=2)
     tpol.add_argument("--eval-every", type=int, default=10_000)
     tpol.add_argument("--eval-episodes", type=int, default=10)
+    tpol.add_argument(
+        "--split",
+        choices=("rl", "train"),
+        default="rl",
+        help="scenes the training episodes are drawn from: rl (the paper's RL subset, 10 scenes) or train "
+        "(the reconstructors' 95 training scenes); never the evaluation scenes the benchmark scores on",
+    )
     tpol.add_argument("--eval-split", default="eval", help="split of the held-out evaluation episodes")
     tpol.add_argument("--out-dir", default="agents/ppo_transformer")
     tpol.add_argument("--seed", type=int, default=0)

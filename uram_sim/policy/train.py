@@ -73,6 +73,18 @@ class PPOConfig:
     eval_every: int = 10_000
     seed: int = 0
 
+    def __post_init__(self) -> None:
+        if self.env.split == "eval":
+            raise ValueError(
+                "env.split is 'eval', the scenes the closed-loop benchmark scores on; "
+                "train on 'rl' (the paper's RL subset) or 'train' (--split)"
+            )
+        if self.eval_split == self.env.split:
+            raise ValueError(
+                f"eval_split {self.eval_split!r} is the training split, so the evaluation would not be held out; "
+                "pick another split (--eval-split)"
+            )
+
 
 def _make_env(cfg: RadioMappingConfig, seed: int, threads: int | None = None):
     def make() -> RadioMappingEnv:
