@@ -1,9 +1,10 @@
 """PPO training of the transformer policy (paper Algorithm 3), readable top to bottom.
 
 The environments draw episodes from the dataset's RL subset (10 test-split scenes × 10
-transmitters, paper §VI-C) with the Stage I reconstructor frozen; parallel environments
-run in subprocesses. Every ``eval_every`` steps the policy flies held-out closed-loop
-episodes (evaluation scenes it never trains on) and the mean final RMSE and Σ go to
+transmitters, paper §VI-C), or from the reconstructors' training scenes (``env.split =
+"train"``), never from the evaluation scenes, with the Stage I reconstructor frozen; parallel
+environments run in subprocesses. Every ``eval_every`` steps the policy flies held-out
+episodes of another split (by default the evaluation scenes' closed-loop episodes) and the mean final RMSE and Σ go to
 ``eval.csv``; training progress goes to ``progress.csv`` and ``learning_curve.png``.
 Checkpoints are written atomically; ``resume=True`` continues from the last one.
 """
