@@ -41,6 +41,11 @@ def test_import_osm_writes_city_tiles_and_summary(tmp_path, helsinki_pbf, capsys
         (["city", "import", "sionna:atlantis", "--out-dir", "x"], "no scene 'atlantis'"),
         (["city", "stats", "procedural:suburb:1"], "unknown procedural style 'suburb'"),
         (["city", "stats", "procedural:midrise:x"], "seed must be an integer"),
+        # names and weights are checked before any work (a benchmark would load its maps first)
+        (["bench", "closed-loop", "--planners", "nosuch", "--out-dir", "b"], "--planners 'nosuch': no planner named"),
+        (["bench", "recon", "--reconstructors", "idw,nosuch", "--out-dir", "b"], "registered: "),
+        (["render", "--reconstructor", "bayes_unet@missing.pt"], "its weights file missing.pt does not exist"),
+        (["city", "generate", "--out", "/proc/no/c.json"], "--out /proc/no/c.json: cannot make the folder"),
     ],
 )
 def test_bad_input_is_a_clear_error_and_exit_2(tmp_path, monkeypatch, capsys, argv, message):
@@ -56,6 +61,17 @@ def test_bad_arguments_exit_non_zero(capsys):
     with pytest.raises(SystemExit) as err:
         main(["city", "import", "x.osm", "--out-dir", "d", "--tile-m", "-5"])
     assert err.value.code == 2
+    for argv in (
+        ["train", "policy", "--envs", "0"],
+        ["bench", "sim", "--laps", "0"],
+        ["render", "--budget-km", "inf"],
+        ["city", "generate", "--seed", "-1", "--out", "x.json"],
+        ["dataset", "build", "--name", "fixture", "--tx-per-scene", "-1"],
+    ):
+        with pytest.raises(SystemExit) as err:
+            main(argv)
+        assert err.value.code == 2, argv
+    assert "must be at least 1" in capsys.readouterr().err
 
 
 def test_fly_writes_trajectory_summary_and_video(tmp_path, capsys):

@@ -288,6 +288,10 @@ def test_a_parts_code_digest_covers_what_it_imports_and_not_the_other_parts(tmp_
     dkl, unet = RECONSTRUCTORS.code_modules("gp_dkl"), RECONSTRUCTORS.code_modules("bayes_unet")
     assert {"uram_sim.recon.exact_gp", "uram_sim.recon.baselines", "uram_sim.recon.gp_dkl"} <= set(dkl)
     assert "uram_sim.recon.unet" in unet and not {"uram_sim.recon.gp_dkl", "uram_sim.recon.baselines"} & set(unet)
+    # the policy's network is unpickled from its model.zip, and its code is the planner's still
+    from uram_sim.planning.planners import PLANNERS
+
+    assert {"uram_sim.policy.network", "uram_sim.policy.sb3_policy"} <= set(PLANNERS.code_modules("ppo"))
 
 
 def test_the_environments_code_digest_covers_the_episode_loop_and_not_the_parts():

@@ -140,3 +140,54 @@ def replace_steps(cfg, steps):
     from dataclasses import replace
 
     return replace(cfg, total_steps=steps)
+
+
+def test_lookahead_reads_the_uncertainty_past_each_candidate():
+    from uram_sim.policy.network import PolicyNetConfig
+
+    net = CandidateTransformer(4, PolicyNetConfig(lookahead=(0.0, 0.2, 0.4), lookahead_windows=(1, 5)))
+    u = torch.zeros(1, 4, 50, 50)
+    u[:, :, 20:30, 45:50] = 5.0  # an uncertain patch at the east edge (columns are x), rows 20-30 (y)
+    agent = torch.tensor([[1.0, 0.5, 0.5, 0.5]])
+    # two candidates 0.1 from the drone: one heading east toward the patch, one west away from it
+    xyz = torch.tensor([[[0.6, 0.5, 0.5], [0.4, 0.5, 0.5]]])
+    readings = net._lookahead(torch.log1p(u), xyz, xyz - agent[:, None, 1:4])
+    assert readings.shape == (1, 2, 6)
+    east, west = readings[0, 0].reshape(2, 3), readings[0, 1].reshape(2, 3)
+    # unsmoothed (window 1): nothing at the candidate or 0.2 past it, the patch 0.4 past it (x = 1.0)
+    assert torch.allclose(east[0, :2], torch.zeros(2)) and east[0, 2] > 0.5
+    assert torch.allclose(west, torch.zeros_like(west))  # off the map and away from the patch
+    with pytest.raises(ValueError, match="odd positive"):
+        PolicyNetConfig(lookahead=(0.1,), lookahead_windows=(4,))
+
+
+def test_warm_start_adds_lookahead_inputs_without_changing_the_policy():
+    from stable_baselines3 import PPO
+
+    from uram_sim.policy.planner import DEFAULT_POLICY
+    from uram_sim.policy.sb3_policy import CandidatePolicy
+    from uram_sim.policy.train import warm_start
+
+    source = PPO.load(DEFAULT_POLICY, device="cpu").policy
+    seeded = CandidatePolicy(
+        source.observation_space,
+        source.action_space,
+        lambda _: 1e-4,
+        net_config={"lookahead": (0.0, 0.1, 0.3), "lookahead_windows": (5, 15)},
+    )
+    warm_start(seeded, DEFAULT_POLICY)
+    m = source.observation_space["candidates"].shape[0]
+    u, agent, cands = _batch(b=4, m=m)
+    u = torch.nn.functional.interpolate(u, size=source.observation_space["uncertainty"].shape[1:]) * 3.0
+    with torch.no_grad():
+        before, after = source.net(u, agent, cands), seeded.net(u, agent, cands)
+    assert torch.allclose(before[0], after[0], atol=1e-5) and torch.allclose(before[1], after[1], atol=1e-5)
+    # and it learns from them: the new inputs get gradients
+    seeded.net(u, agent, cands)[0].masked_fill(cands[..., 5] < 0.5, 0.0).sum().backward()
+    first = seeded.net.token_mlp[0].weight
+    assert first.grad[:, -6:].abs().sum() > 0
+    other = CandidatePolicy(
+        source.observation_space, source.action_space, lambda _: 1e-4, net_config={"d_model": 32, "heads": 4}
+    )
+    with pytest.raises(ValueError, match="warm starts only add lookahead inputs"):
+        warm_start(other, DEFAULT_POLICY)

@@ -46,9 +46,28 @@ def _positive(text: str) -> float:
         value = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"{text!r} must be positive")
+    if not (value > 0 and math.isfinite(value)):
+        raise argparse.ArgumentTypeError(f"{text!r} must be a positive finite number")
     return value
+
+
+def _whole_number(minimum: int, what: str):
+    """An argparse type: a whole number of at least ``minimum``."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a whole number; write e.g. {max(minimum, 2)}") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"{text!r} must be at least {minimum}{what}")
+        return value
+
+    return parse
+
+
+_count = _whole_number(1, "")  # steps, threads, workers, scenes …
+_seed = _whole_number(0, " (seeds are non-negative)")
 
 
 def cmd_generate(args: argparse.Namespace) -> None:
@@ -165,7 +184,9 @@ def _numbers(text: str) -> tuple[float, ...]:
     """An argparse type: a comma-separated list of non-negative numbers, e.g. ``0.005,0.02``."""
     values = _floats(text)
     if not values or min(values) < 0:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a list of non-negative numbers; write e.g. 0.005,0.02")
+        raise argparse.ArgumentTypeError(
+            f"{text!r} is not a comma-separated list of non-negative numbers, e.g. 1,2 or 0.005,0.02"
+        )
     return values
 
 
@@ -252,9 +273,13 @@ def cmd_dataset_build(args: argparse.Namespace) -> None:
     from uram_sim.radio.dataset import DatasetConfig, Quality, build_dataset, fixture_config
 
     cfg = fixture_config() if args.name == "fixture" else DatasetConfig(name=args.name)
-    if args.tx_per_scene or args.samples:
+    if args.tx_per_scene is not None or args.samples is not None:
         quality = {
-            k: Quality(args.tx_per_scene or q.tx_per_scene, int(args.samples or q.samples_per_tx), max(q.runs, 2))
+            k: Quality(
+                q.tx_per_scene if args.tx_per_scene is None else args.tx_per_scene,
+                int(q.samples_per_tx if args.samples is None else args.samples),
+                max(q.runs, 2),
+            )
             for k, q in cfg.quality.items()
         }
         cfg = replace(cfg, quality=quality)
@@ -463,6 +488,7 @@ def cmd_bench_env(args: argparse.Namespace) -> None:
 
 def cmd_train_policy(args: argparse.Namespace) -> None:
     from uram_sim.envs.radio_mapping import RadioMappingConfig
+    from uram_sim.policy.network import PolicyNetConfig
     from uram_sim.policy.train import PPOConfig, train_policy
 
     env = RadioMappingConfig(
@@ -481,6 +507,8 @@ def cmd_train_policy(args: argparse.Namespace) -> None:
         eval_episodes=args.eval_episodes,
         eval_split=args.eval_split,
         seed=args.seed,
+        net=PolicyNetConfig(lookahead=args.lookahead),
+        init_from=args.init_from,
     )
     result = train_policy(cfg, resume=not args.restart)
     print(
@@ -555,7 +583,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     gen = city.add_parser("generate", help="generate a procedural OSM-style city")
     gen.add_argument("--style", choices=STYLE_NAMES, default="midrise")
-    gen.add_argument("--seed", type=int, default=0)
+    gen.add_argument("--seed", type=_seed, default=0)
     gen.add_argument("--size-m", type=_positive, default=200.0, help="scene edge length [m]")
     gen.add_argument(
         "--block-size-m",
@@ -593,7 +621,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     stats = city.add_parser("stats", parents=[tiling], help="tile statistics, side by side")
     stats.add_argument("sources", nargs="+", help=f"{SOURCE_HELP}, or a folder of tiles")
-    stats.add_argument("--seeds", type=int, default=10, help="seeds per procedural:<style> without a seed")
+    stats.add_argument("--seeds", type=_count, default=10, help="seeds per procedural:<style> without a seed")
     stats.add_argument("--markdown", help="also write the table to this .md file")
     stats.set_defaults(func=cmd_stats)
 
@@ -619,8 +647,8 @@ def build_parser() -> argparse.ArgumentParser:
     bench = verbs.add_parser("bench", help="benchmarks").add_subparsers(dest="bench_verb", required=True)
     bsim = bench.add_parser("sim", help="flight-loop speed against raw mj_step, depth frames/s per backend")
     bsim.add_argument("--city", default="procedural:downtown:0", help=SOURCE_HELP)
-    bsim.add_argument("--laps", type=int, default=2, help="laps of the survey square per measurement")
-    bsim.add_argument("--repeats", type=int, default=3, help="repeats per measurement (the fastest is kept)")
+    bsim.add_argument("--laps", type=_count, default=2, help="laps of the survey square per measurement")
+    bsim.add_argument("--repeats", type=_count, default=3, help="repeats per measurement (the fastest is kept)")
     bsim.add_argument("--json-out")
     bsim.add_argument("--markdown-out")
     bsim.set_defaults(func=cmd_bench_sim)
@@ -628,14 +656,14 @@ def build_parser() -> argparse.ArgumentParser:
     brad = bench.add_parser("radio", help="dataset builder against raw RadioMapSolver calls; 1 vs 25 tx per call")
     brad.add_argument("--city", default="procedural:midrise:0", help=SOURCE_HELP)
     brad.add_argument("--samples", type=_positive, default=1e6, help="rays per transmitter")
-    brad.add_argument("--tx", type=int, default=25, help="transmitters")
+    brad.add_argument("--tx", type=_count, default=25, help="transmitters")
     brad.add_argument("--json-out")
     brad.set_defaults(func=cmd_bench_radio)
 
     brec = bench.add_parser("recon", help="offline reconstruction benchmark on the test split")
     brec.add_argument("--dataset", default="uram-150")
     brec.add_argument("--reconstructors", default="bayes_unet,gp,idw", help="comma-separated registered names")
-    brec.add_argument("--max-maps", type=int, help="use at most this many test fields")
+    brec.add_argument("--max-maps", type=_count, help="use at most this many test fields")
     brec.add_argument("--iid", type=_numbers, help="i.i.d. sampling shares (default 0.005,0.01,0.02,0.05)")
     brec.add_argument("--flight-km", type=_numbers, help="flight-mask lengths [km] (default 1,2,4)")
     brec.add_argument("--geometry", type=_numbers, help="visible shares of the height map (default 0,0.5,1)")
@@ -644,10 +672,10 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         help="censor the samples at this path gain [dB], as the closed loop's scanner does (-120); default: no floor",
     )
-    brec.add_argument("--seed", type=int, default=0)
+    brec.add_argument("--seed", type=_seed, default=0)
     brec.add_argument(
         "--latency-repeats",
-        type=int,
+        type=_count,
         default=1,
         help="timed calls per field and setting; the latency is their median (the scores stay those of one call)",
     )
@@ -662,8 +690,8 @@ def build_parser() -> argparse.ArgumentParser:
     benv.add_argument("--dataset", default="uram-150")
     benv.add_argument("--split", default="rl")
     benv.add_argument("--reconstructor", default="bayes_unet")
-    benv.add_argument("--steps", type=int, default=40)
-    benv.add_argument("--threads", type=int, default=1, help="torch threads (1: the one-core figure)")
+    benv.add_argument("--steps", type=_count, default=40)
+    benv.add_argument("--threads", type=_count, default=1, help="torch threads (1: the one-core figure)")
     benv.add_argument("--json-out")
     benv.set_defaults(func=cmd_bench_env)
 
@@ -675,14 +703,14 @@ def build_parser() -> argparse.ArgumentParser:
     dbuild.add_argument("--out-dir", help="folder (default: assets/datasets/<name>)")
     dbuild.add_argument(
         "--tx-per-scene",
-        type=int,
+        type=_count,
         help="transmitters per scene in the splits built (paper: 25); a larger count extends a built dataset",
     )
     dbuild.add_argument("--samples", type=_positive, help="rays per transmitter in every split (paper scale: 1e8)")
-    dbuild.add_argument("--workers", type=int, default=1, help="scenes in parallel")
+    dbuild.add_argument("--workers", type=_count, default=1, help="scenes in parallel")
     dbuild.add_argument("--executor", choices=("local", "ray"), default="local")
     dbuild.add_argument("--splits", default="train,rl,eval", help="which splits to build now")
-    dbuild.add_argument("--max-scenes", type=int, help="stop after this many scenes")
+    dbuild.add_argument("--max-scenes", type=_count, help="stop after this many scenes")
     dbuild.add_argument(
         "--retrace",
         help="scene ids (comma-separated) whose transmitters are placed again and traced again, "
@@ -701,10 +729,10 @@ def build_parser() -> argparse.ArgumentParser:
     trec = train.add_parser("recon", help="train the Bayesian UNet (paper Algorithm 1); resumes")
     trec.add_argument("--dataset", default="uram-150")
     trec.add_argument("--out-dir", default="agents/bayes_unet")
-    trec.add_argument("--epochs", type=int, default=150)
-    trec.add_argument("--batch-size", type=int, default=64)
+    trec.add_argument("--epochs", type=_count, default=150)
+    trec.add_argument("--batch-size", type=_count, default=64)
     trec.add_argument("--lr", type=float, default=1e-3)
-    trec.add_argument("--width", type=int, default=16, help="channels of the first UNet stage")
+    trec.add_argument("--width", type=_count, default=16, help="channels of the first UNet stage")
     trec.add_argument(
         "--multipliers",
         type=_multipliers,
@@ -728,7 +756,9 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="locate the transmitter from the samples and feed its free-space gain and line of sight to the network",
     )
-    trec.add_argument("--convs-per-stage", type=int, default=1, help="3 × 3 convolutions per UNet stage (the paper: 1)")
+    trec.add_argument(
+        "--convs-per-stage", type=_count, default=1, help="3 × 3 convolutions per UNet stage (the paper: 1)"
+    )
     trec.add_argument(
         "--floor-share",
         type=float,
@@ -737,11 +767,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     trec.add_argument(
         "--train-scenes",
-        type=int,
+        type=_count,
         help="train on this many of the training scenes, drawn by the seed (default: all; validation is unchanged)",
     )
-    trec.add_argument("--threads", type=int, default=2, help="torch CPU threads")
-    trec.add_argument("--seed", type=int, default=0)
+    trec.add_argument("--threads", type=_count, default=2, help="torch CPU threads")
+    trec.add_argument("--seed", type=_seed, default=0)
     trec.add_argument("--restart", action="store_true", help="ignore an existing checkpoint")
     trec.add_argument(
         "--recalibrate",
@@ -753,29 +783,29 @@ def build_parser() -> argparse.ArgumentParser:
     tdkl = train.add_parser("gp-dkl", help="pretrain the GP-DKL feature extractor and kernel on the training maps")
     tdkl.add_argument("--dataset", default="uram-150")
     tdkl.add_argument("--out-dir", default="agents/gp_dkl")
-    tdkl.add_argument("--steps", type=int, default=600)
-    tdkl.add_argument("--seed", type=int, default=0)
+    tdkl.add_argument("--steps", type=_count, default=600)
+    tdkl.add_argument("--seed", type=_seed, default=0)
     tdkl.set_defaults(func=cmd_train_gp_dkl)
 
     tatt = train.add_parser("gp-att", help="train GP-ATT (an attentive neural process on the samples alone)")
     tatt.add_argument("--dataset", default="uram-150")
     tatt.add_argument("--out-dir", default="agents/gp_att")
-    tatt.add_argument("--steps", type=int, default=5000, help="training steps (ATTConfig.steps)")
+    tatt.add_argument("--steps", type=_count, default=5000, help="training steps (ATTConfig.steps)")
     tatt.add_argument(
         "--objective", choices=("ml", "elbo"), default="ml", help="the predictive's likelihood or the ELBO (ATTConfig)"
     )
-    tatt.add_argument("--threads", type=int, default=2)
-    tatt.add_argument("--seed", type=int, default=0)
+    tatt.add_argument("--threads", type=_count, default=2)
+    tatt.add_argument("--seed", type=_seed, default=0)
     tatt.set_defaults(func=cmd_train_gp_att)
 
     tss = train.add_parser("spectrum-surveying", help="train the Spectrum Surveying baseline on the training maps")
     tss.add_argument("--dataset", default="uram-150")
     tss.add_argument("--out-dir", default="agents/spectrum_surveying")
     tss.add_argument("--loss", choices=("reference", "nll"), default="reference")
-    tss.add_argument("--width", type=int, default=24)
-    tss.add_argument("--epochs", type=int, default=40, help="in the reference proportions: ½ joint, ¼ μ, ¼ σ")
-    tss.add_argument("--threads", type=int, default=2, help="torch CPU threads")
-    tss.add_argument("--seed", type=int, default=0)
+    tss.add_argument("--width", type=_count, default=24)
+    tss.add_argument("--epochs", type=_count, default=40, help="in the reference proportions: ½ joint, ¼ μ, ¼ σ")
+    tss.add_argument("--threads", type=_count, default=2, help="torch CPU threads")
+    tss.add_argument("--seed", type=_seed, default=0)
     tss.add_argument("--val-fraction", type=float, default=0.1, help="share of the scenes held out for validation")
     tss.add_argument(
         "--floor-share",
@@ -796,20 +826,29 @@ def build_parser() -> argparse.ArgumentParser:
     tpol.add_argument("--reconstructor", default="bayes_unet")
     tpol.add_argument("--budget-km", type=_positive, default=1.0)
     tpol.add_argument("--flight-mode", choices=("mujoco", "kinematic"), default="mujoco")
-    tpol.add_argument("--steps", type=int, default=200_000)
-    tpol.add_argument("--envs", type=int, default=2)
-    tpol.add_argument("--eval-every", type=int, default=10_000)
-    tpol.add_argument("--eval-episodes", type=int, default=10)
+    tpol.add_argument("--steps", type=_count, default=200_000)
+    tpol.add_argument("--envs", type=_count, default=2)
+    tpol.add_argument("--eval-every", type=_count, default=10_000)
+    tpol.add_argument("--eval-episodes", type=_count, default=10)
     tpol.add_argument(
         "--split",
         choices=("rl", "train"),
         default="rl",
         help="scenes the training episodes are drawn from: rl (the paper's RL subset, 10 scenes) or train "
-        "(the reconstructors' 95 training scenes); never the evaluation scenes the benchmark scores on",
+        "(its 105 scenes: the reconstructors' training and validation scenes); never the evaluation scenes "
+        "the benchmark scores on",
     )
     tpol.add_argument("--eval-split", default="eval", help="split of the held-out evaluation episodes")
+    tpol.add_argument(
+        "--lookahead",
+        type=_numbers,
+        default=(),
+        help="distances past each candidate, as fractions of the area (e.g. 0,0.1,0.2,0.35,0.5), where its "
+        "token reads the smoothed uncertainty map (default: none, the paper's network)",
+    )
+    tpol.add_argument("--init-from", help="a trained policy's model.zip whose weights seed a fresh run")
     tpol.add_argument("--out-dir", default="agents/ppo_transformer")
-    tpol.add_argument("--seed", type=int, default=0)
+    tpol.add_argument("--seed", type=_seed, default=0)
     tpol.add_argument("--restart", action="store_true")
     tpol.set_defaults(func=cmd_train_policy)
 
@@ -819,7 +858,7 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--reconstructor", default=reconstructor, help="registered reconstructor")
         p.add_argument("--budget-km", type=_positive, default=1.0)
         p.add_argument("--flight-mode", choices=("mujoco", "kinematic"), default="mujoco")
-        p.add_argument("--seed", type=int, default=0, help="episode seed when the split has no fixed episodes")
+        p.add_argument("--seed", type=_seed, default=0, help="episode seed when the split has no fixed episodes")
         p.add_argument("--split", default="eval", help="eval (the fixed closed-loop episodes), rl or train (drawn)")
 
     render = verbs.add_parser("render", help="fly one closed-loop episode to an MP4, a Rerun .rrd and a summary")
@@ -842,10 +881,10 @@ def build_parser() -> argparse.ArgumentParser:
     bcl.add_argument("--reconstructors", default="bayes_unet,spectrum_surveying,gp_dkl")
     bcl.add_argument("--planners", default="ppo,cmaes,mcts,random,greedy", help="the first is the paired reference")
     bcl.add_argument("--budgets-km", type=_numbers, default=(1.0, 2.0, 4.0), help="travel budgets [km]")
-    bcl.add_argument("--scenes", type=int, help="use the first N evaluation scenes (default: all)")
-    bcl.add_argument("--tx-per-scene", type=int, help="episodes per scene (default: all)")
+    bcl.add_argument("--scenes", type=_count, help="use the first N evaluation scenes (default: all)")
+    bcl.add_argument("--tx-per-scene", type=_count, help="episodes per scene (default: all)")
     bcl.add_argument("--flight-mode", choices=("mujoco", "kinematic"), default="mujoco")
-    bcl.add_argument("--workers", type=int, default=2)
+    bcl.add_argument("--workers", type=_count, default=2)
     bcl.add_argument("--executor", choices=("local", "ray"), default="local")
     bcl.add_argument("--out-dir", default="bench-closed-loop")
     bcl.set_defaults(func=cmd_bench_closed_loop)
@@ -855,15 +894,69 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line; returns the exit status (0 ok, 2 bad input)."""
     args = build_parser().parse_args(argv)
-    if getattr(args, "seeds", 1) < 1:
-        print("uram-sim: error: --seeds must be at least 1", file=sys.stderr)
-        return 2
     try:
+        # bad names and unwritable paths are found before any work, not after an episode, a
+        # training run or the loading of a dataset's maps
+        _check_parts(args)
+        _check_outputs(args)
         args.func(args)
     except (CityError, UsageError, ValueError, RuntimeError) as err:
         print(f"uram-sim: error: {err}", file=sys.stderr)
         return 2
+    except KeyError as err:  # the registries' lookups: the message lists the registered names
+        print(f"uram-sim: error: {err.args[0] if err.args else err}", file=sys.stderr)
+        return 2
+    except OSError as err:
+        where = f"{err.filename}: {err.strerror}" if err.filename and err.strerror else str(err)
+        print(f"uram-sim: error: {where}", file=sys.stderr)
+        return 2
     return 0
+
+
+# the flags that name registered parts, and the flags that name files or folders written
+_PART_FLAGS = ("reconstructor", "reconstructors", "planner", "planners")
+_OUTPUT_FOLDER_FLAGS = ("out_dir",)
+_OUTPUT_FILE_FLAGS = ("out", "json_out", "markdown_out", "summary_out", "trajectory_out", "png", "markdown")
+
+
+def _flag(attr: str) -> str:
+    return "--" + attr.replace("_", "-")
+
+
+def _check_parts(args: argparse.Namespace) -> None:
+    """Every part a flag names is registered, and the weights file it would load exists."""
+    from uram_sim.planning.planners import PLANNERS
+    from uram_sim.recon.registry import RECONSTRUCTORS
+
+    for attr in _PART_FLAGS:
+        value = getattr(args, attr, None)
+        if not isinstance(value, str):
+            continue
+        registry = PLANNERS if attr.startswith("planner") else RECONSTRUCTORS
+        for spec in value.split(","):
+            try:
+                weights = registry.weights_file(spec)
+            except KeyError as err:
+                raise UsageError(f"{_flag(attr)} {spec!r}: {err.args[0]}") from None
+            if weights is not None and not weights.is_file():
+                raise UsageError(
+                    f"{_flag(attr)} {spec!r}: its weights file {weights} does not exist; train it first "
+                    "(`uram-sim train ...`, see the README) or name an existing one after '@'"
+                )
+
+
+def _check_outputs(args: argparse.Namespace) -> None:
+    """The folders the command writes into can be made (they are made now, as the command would)."""
+    folders = [(a, Path(getattr(args, a))) for a in _OUTPUT_FOLDER_FLAGS if getattr(args, a, None)]
+    folders += [(a, Path(getattr(args, a)).parent) for a in _OUTPUT_FILE_FLAGS if getattr(args, a, None)]
+    for attr, folder in folders:
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+        except OSError as err:
+            raise UsageError(
+                f"{_flag(attr)} {getattr(args, attr)}: cannot make the folder {folder} ({err.strerror or err}); "
+                "pick a writable place"
+            ) from None
 
 
 if __name__ == "__main__":

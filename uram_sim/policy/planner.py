@@ -19,13 +19,18 @@ def load_policy(path: str | Path) -> Any:
     """A stable-baselines3 PPO model written by ``uram-sim train policy`` (CPU)."""
     from stable_baselines3 import PPO
 
+    # the saved model names this class only by pickle; importing it here, not leaving it to
+    # the unpickler, puts the network's code in the planner's code digest (a change to the
+    # network's forward pass must stale the closed-loop rows it flew)
+    from uram_sim.policy.sb3_policy import CandidatePolicy
+
     p = Path(path)
     if not p.is_file():
         raise FileNotFoundError(
             f"{p}: no trained policy; train one with `uram-sim train policy` "
             "(it writes agents/ppo_transformer/model.zip)"
         )
-    return PPO.load(p, device="cpu")
+    return PPO.load(p, device="cpu", custom_objects={"policy_class": CandidatePolicy})
 
 
 @register_planner("ppo", weights_arg="path")

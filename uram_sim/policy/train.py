@@ -24,6 +24,7 @@ import numpy as np
 from uram_sim.envs.radio_mapping import RadioMappingConfig, RadioMappingEnv
 from uram_sim.envs.rollout import run_episode
 from uram_sim.fileio import atomic_write_bytes, atomic_write_text
+from uram_sim.policy.network import PolicyNetConfig
 from uram_sim.policy.planner import PolicyPlanner
 from uram_sim.settings import changed_settings
 from uram_sim.training_log import write_training_log
@@ -53,6 +54,10 @@ class PPOConfig:
         n_steps: Rollout length per update (over all environments).
         eval_every: Steps between evaluations.
         seed: Seed of everything.
+        net: Sizes of the actor–critic (``lookahead`` gives its tokens what lies past each
+            candidate).
+        init_from: A trained policy (``model.zip``) whose weights seed a fresh run
+            (:func:`warm_start`); a run that resumes from its checkpoint ignores it.
     """
 
     env: RadioMappingConfig = field(default_factory=RadioMappingConfig)
@@ -73,6 +78,8 @@ class PPOConfig:
     n_steps: int = 1024
     eval_every: int = 10_000
     seed: int = 0
+    net: PolicyNetConfig = field(default_factory=PolicyNetConfig)
+    init_from: str | None = None
 
     def __post_init__(self) -> None:
         if self.env.split == "eval":
@@ -84,6 +91,13 @@ class PPOConfig:
             raise ValueError(
                 f"eval_split {self.eval_split!r} is the training split, so the evaluation would not be held out; "
                 "pick another split (--eval-split)"
+            )
+        for name in ("n_envs", "eval_every", "eval_episodes", "n_steps", "batch_size", "n_epochs"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be at least 1, got {getattr(self, name)!r}")
+        if self.init_from is not None and not Path(self.init_from).is_file():
+            raise FileNotFoundError(
+                f"init_from {self.init_from!r} is not a file; pass a model.zip written by `uram-sim train policy`"
             )
 
 
@@ -131,10 +145,12 @@ def train_policy(cfg: PPOConfig, resume: bool = True) -> dict[str, Any]:
     torch.set_num_threads(max(1, os.cpu_count() or 1))
     out = Path(cfg.out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    factories = [_make_env(cfg.env, cfg.seed + i, 1 if cfg.n_envs > 1 else None) for i in range(cfg.n_envs)]
-    venv = SubprocVecEnv(factories) if cfg.n_envs > 1 else DummyVecEnv(factories)
+    # the held-out environment is made here first, so a bad dataset or reconstructor is told in
+    # this process, not as a broken pipe from the environment subprocesses
     eval_cfg = replace(cfg.env, split=cfg.eval_split)
     held_out = RadioMappingEnv(eval_cfg).episodes[: cfg.eval_episodes]
+    factories = [_make_env(cfg.env, cfg.seed + i, 1 if cfg.n_envs > 1 else None) for i in range(cfg.n_envs)]
+    venv = SubprocVecEnv(factories) if cfg.n_envs > 1 else DummyVecEnv(factories)
     if not held_out:  # a split without fixed closed-loop episodes: seeded draws, the same every time
         held_out = [{"id": None, "seed": 10_000 + i} for i in range(cfg.eval_episodes)]
     ckpt = out / "checkpoint.zip"
@@ -152,16 +168,19 @@ def train_policy(cfg: PPOConfig, resume: bool = True) -> dict[str, Any]:
         "seed": cfg.seed,
         "device": "cpu",
         "verbose": 1,  # a table per rollout: the training's progress
+        "policy_kwargs": {"net_config": asdict(cfg.net)},
     }
     resumed = resume and ckpt.is_file()
     if resumed:
         # the checkpoint's weights, optimiser state and step count under this run's settings:
         # without the overrides PPO.load brings back the saved hyperparameters, and a resumed
         # run with another learning rate or rollout length would ignore them
-        settings = {k: v for k, v in ppo_kwargs.items() if k not in ("seed", "device", "verbose")}
+        settings = {k: v for k, v in ppo_kwargs.items() if k not in ("seed", "device", "verbose", "policy_kwargs")}
         model = PPO.load(ckpt, env=venv, device="cpu", custom_objects=settings)
     else:
         model = PPO(CandidatePolicy, venv, **ppo_kwargs)
+        if cfg.init_from is not None:
+            warm_start(model.policy, cfg.init_from)
     write_train_config(out / "train_config.json", asdict(cfg), resumed)
     # a resumed run keeps the logs up to its checkpoint; a fresh one starts them again
     evals = [r for r in _read_csv(out / "eval.csv") if resumed and r["step"] <= model.num_timesteps]
@@ -194,6 +213,43 @@ def train_policy(cfg: PPOConfig, resume: bool = True) -> dict[str, Any]:
     _save(model, out, evals, progress, final=True)
     venv.close()
     return evals[-1]
+
+
+def warm_start(policy: Any, source: str | Path) -> None:
+    """Seed ``policy``'s weights from the trained policy at ``source``.
+
+    Weights of equal shape are copied. A layer that reads more inputs than the source's (the
+    token MLP's first layer, when ``lookahead`` appends its readings to the token's inputs)
+    gets the source's weights on the inputs they share and zeros on the new ones, so the
+    seeded network starts out computing exactly what the source did.
+
+    Raises:
+        ValueError: the two networks differ otherwise (other sizes, other layers).
+    """
+    import torch
+    from stable_baselines3 import PPO
+
+    before = PPO.load(source, device="cpu").policy.state_dict()
+    after = policy.state_dict()
+    if set(before) != set(after):
+        raise ValueError(
+            f"{source}: its network's layers differ from this run's ({sorted(set(before) ^ set(after))}); "
+            "warm starts only add lookahead inputs to the same sizes"
+        )
+    with torch.no_grad():
+        for name, value in after.items():
+            old = before[name]
+            if old.shape == value.shape:
+                value.copy_(old)
+            elif value.ndim == 2 and old.shape[0] == value.shape[0] and old.shape[1] < value.shape[1]:
+                value.zero_()
+                value[:, : old.shape[1]].copy_(old)
+            else:
+                raise ValueError(
+                    f"{source}: layer {name} has shape {tuple(old.shape)}, this run's {tuple(value.shape)}; "
+                    "warm starts only add lookahead inputs to the same sizes"
+                )
+    policy.load_state_dict(after)
 
 
 def write_train_config(path: Path, doc: dict[str, Any], resumed: bool) -> None:
