@@ -46,6 +46,7 @@ def test_import_osm_writes_city_tiles_and_summary(tmp_path, helsinki_pbf, capsys
         (["bench", "recon", "--reconstructors", "idw,nosuch", "--out-dir", "b"], "registered: "),
         (["render", "--reconstructor", "bayes_unet@missing.pt"], "its weights file missing.pt does not exist"),
         (["city", "generate", "--out", "/proc/no/c.json"], "--out /proc/no/c.json: cannot make the folder"),
+        (["city", "mesh", "procedural:midrise:0", "--out", "c.ply", "--format", "glb"], "should end in .glb"),
     ],
 )
 def test_bad_input_is_a_clear_error_and_exit_2(tmp_path, monkeypatch, capsys, argv, message):

@@ -159,6 +159,11 @@ def cmd_stats(args: argparse.Namespace) -> None:
 
 
 def cmd_mesh(args: argparse.Namespace) -> None:
+    suffix = Path(args.out).suffix.lower()
+    if args.format == "ply" and suffix in (".ply", ".obj", ".glb"):
+        raise UsageError(f"--out {args.out}: ply meshes go to a folder, one file per part; name a folder")
+    if args.format != "ply" and suffix != f".{args.format}":
+        raise UsageError(f"--out {args.out}: a {args.format} file should end in .{args.format} (or pass --format)")
     city, _ = load_source(args.city)
     paths = export_city_meshes(city, args.out, fmt=args.format, geometry=args.geometry)
     print(f"wrote {len(paths)} file(s): {paths[0] if len(paths) == 1 else args.out}")
