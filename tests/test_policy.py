@@ -134,6 +134,11 @@ def test_train_policy_writes_the_agent_and_resumes(tmp_path):
     doc = json.loads((out / "train_config.json").read_text())
     assert doc["learning_rate"] == 1e-5 and doc["env"]["budget_km"] == 0.12
     assert [(e["learning_rate"], e["env"]["budget_km"]) for e in doc["earlier"]] == [(3e-4, 0.1)]
+    # a checkpoint of another network is not resumed under this one's settings
+    from uram_sim.policy.network import PolicyNetConfig
+
+    with pytest.raises(ValueError, match="holds another network"):
+        train_policy(replace(cfg, total_steps=64, net=PolicyNetConfig(lookahead=(0.1,))))
 
 
 def replace_steps(cfg, steps):

@@ -32,7 +32,9 @@ class CandidatePolicy(ActorCriticPolicy):
         net_config: dict[str, Any] | None = None,
         **kwargs: Any,
     ) -> None:
-        self.net_config = PolicyNetConfig(**(net_config or {}))
+        # tuples may come back from a saved model's settings as lists
+        doc = {k: tuple(v) if isinstance(v, list) else v for k, v in (net_config or {}).items()}
+        self.net_config = PolicyNetConfig(**doc)
         super().__init__(observation_space, action_space, lr_schedule, **kwargs)
 
     def _build(self, lr_schedule: Any) -> None:

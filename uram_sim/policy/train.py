@@ -177,6 +177,12 @@ def train_policy(cfg: PPOConfig, resume: bool = True) -> dict[str, Any]:
         # run with another learning rate or rollout length would ignore them
         settings = {k: v for k, v in ppo_kwargs.items() if k not in ("seed", "device", "verbose", "policy_kwargs")}
         model = PPO.load(ckpt, env=venv, device="cpu", custom_objects=settings)
+        if model.policy.net_config != cfg.net:
+            venv.close()
+            raise ValueError(
+                f"{ckpt} holds another network ({model.policy.net_config}) than this run's ({cfg.net}); "
+                "resume it with its own settings (--lookahead), or start afresh (--restart, --init-from)"
+            )
     else:
         model = PPO(CandidatePolicy, venv, **ppo_kwargs)
         if cfg.init_from is not None:
