@@ -603,7 +603,7 @@ def test_offline_benchmark_writes_its_tables(tmp_path, capsys):
         belief_metrics(truth[0], truth[0], truth, valid)  # a belief of one layer
     from uram_sim.bench.recon_offline import OfflineBenchConfig
 
-    with pytest.raises(ValueError, match=r"iid_fractions holds \[2.0\]: shares, not percentages"):
+    with pytest.raises(ValueError, match=r"iid_fractions holds \[2.0\]: each must be a share in \(0, 1\]"):
         OfflineBenchConfig(iid_fractions=(0.02, 2.0))
     with pytest.raises(ValueError, match=r"geometry_visible holds \[50.0\]"):
         OfflineBenchConfig(geometry_visible=(50.0,))

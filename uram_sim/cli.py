@@ -92,12 +92,13 @@ def _tiling(args: argparse.Namespace) -> TilingConfig:
 
 
 def cmd_import(args: argparse.Namespace) -> None:
+    tiling = _tiling(args)  # its settings are checked before anything is written
     city, lines = load_source(args.source)
     for line in lines:
         print(line)
     out = Path(args.out_dir)
     save_city(city, out / f"{city.name}.json")
-    result = tile_city(city, _tiling(args))
+    result = tile_city(city, tiling)
     tiles_dir = out / "tiles"
     for tile in result.tiles:
         save_city(tile, tiles_dir / f"{tile.name}.json")

@@ -91,8 +91,8 @@ class OfflineBenchConfig:
             bad = [v for v in getattr(self, name) if not (0 < v <= 1 if low_open else 0 <= v <= 1)]
             if bad:
                 raise ValueError(
-                    f"{name} holds {bad}: shares, not percentages (0.02 for 2 %), "
-                    f"in {'(0, 1]' if low_open else '[0, 1]'}"
+                    f"{name} holds {bad}: each must be a share in {'(0, 1]' if low_open else '[0, 1]'} "
+                    "(0.02 for 2 %, not 2)"
                 )
         if any(not km > 0 for km in self.trajectory_km):
             raise ValueError(f"trajectory_km must be positive, got {self.trajectory_km}")
