@@ -909,9 +909,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (CityError, UsageError, ValueError, RuntimeError) as err:
         print(f"uram-sim: error: {err}", file=sys.stderr)
         return 2
-    except KeyError as err:  # the registries' lookups: the message lists the registered names
-        print(f"uram-sim: error: {err.args[0] if err.args else err}", file=sys.stderr)
-        return 2
     except OSError as err:
         where = f"{err.filename}: {err.strerror}" if err.filename and err.strerror else str(err)
         print(f"uram-sim: error: {where}", file=sys.stderr)

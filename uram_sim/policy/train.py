@@ -4,8 +4,9 @@ The environments draw episodes from the dataset's RL subset (10 test-split scene
 transmitters, paper §VI-C), or from the reconstructors' training scenes (``env.split =
 "train"``), never from the evaluation scenes, with the Stage I reconstructor frozen; parallel
 environments run in subprocesses. Every ``eval_every`` steps the policy flies held-out
-episodes of another split (by default the evaluation scenes' closed-loop episodes) and the mean final RMSE and Σ go to
-``eval.csv``; training progress goes to ``progress.csv`` and ``learning_curve.png``.
+episodes of another split (by default the evaluation scenes' closed-loop episodes), and the
+mean final RMSE and Σ go to ``eval.csv``; training progress goes to ``progress.csv`` and
+``learning_curve.png``.
 Checkpoints are written atomically; ``resume=True`` continues from the last one.
 """
 
@@ -25,7 +26,7 @@ from uram_sim.envs.radio_mapping import RadioMappingConfig, RadioMappingEnv
 from uram_sim.envs.rollout import run_episode
 from uram_sim.fileio import atomic_write_bytes, atomic_write_text
 from uram_sim.policy.network import PolicyNetConfig
-from uram_sim.policy.planner import PolicyPlanner
+from uram_sim.policy.planner import PolicyPlanner, load_policy
 from uram_sim.settings import changed_settings
 from uram_sim.training_log import write_training_log
 
@@ -233,29 +234,27 @@ def warm_start(policy: Any, source: str | Path) -> None:
         ValueError: the two networks differ otherwise (other sizes, other layers).
     """
     import torch
-    from stable_baselines3 import PPO
 
-    before = PPO.load(source, device="cpu").policy.state_dict()
+    before = load_policy(source).policy.state_dict()
     after = policy.state_dict()
     if set(before) != set(after):
         raise ValueError(
             f"{source}: its network's layers differ from this run's ({sorted(set(before) ^ set(after))}); "
             "warm starts only add lookahead inputs to the same sizes"
         )
-    with torch.no_grad():
-        for name, value in after.items():
-            old = before[name]
-            if old.shape == value.shape:
-                value.copy_(old)
-            elif value.ndim == 2 and old.shape[0] == value.shape[0] and old.shape[1] < value.shape[1]:
-                value.zero_()
-                value[:, : old.shape[1]].copy_(old)
-            else:
-                raise ValueError(
-                    f"{source}: layer {name} has shape {tuple(old.shape)}, this run's {tuple(value.shape)}; "
-                    "warm starts only add lookahead inputs to the same sizes"
-                )
-    policy.load_state_dict(after)
+    seeded = {}
+    for name, value in after.items():
+        old = before[name]
+        if old.shape == value.shape:
+            seeded[name] = old
+        elif value.ndim == 2 and old.shape[0] == value.shape[0] and old.shape[1] < value.shape[1]:
+            seeded[name] = torch.cat([old, old.new_zeros(old.shape[0], value.shape[1] - old.shape[1])], dim=1)
+        else:
+            raise ValueError(
+                f"{source}: layer {name} has shape {tuple(old.shape)}, this run's {tuple(value.shape)}; "
+                "warm starts only add lookahead inputs to the same sizes"
+            )
+    policy.load_state_dict(seeded)
 
 
 def write_train_config(path: Path, doc: dict[str, Any], resumed: bool) -> None:
