@@ -47,12 +47,27 @@ def test_import_osm_writes_city_tiles_and_summary(tmp_path, helsinki_pbf, capsys
         (["render", "--reconstructor", "bayes_unet@missing.pt"], "its weights file missing.pt does not exist"),
         (["city", "generate", "--out", "/proc/no/c.json"], "--out /proc/no/c.json: cannot make the folder"),
         (["city", "mesh", "procedural:midrise:0", "--out", "c.ply", "--format", "glb"], "should end in .glb"),
+        # a mistyped dataset name is not planned as a new full-size dataset
+        (["dataset", "build", "--name", "uram-15"], "'uram-15' is not a layout (uram-150, fixture)"),
+        (["dataset", "info", "uram-15"], "`uram-sim dataset build --name uram-15 --layout uram-150`"),
+        (["dataset", "verify", "data/empty"], "`uram-sim dataset build --out-dir data/empty`"),
+        (["bench", "recon", "--dataset", "nosuch", "--out-dir", "b"], "--dataset 'nosuch': no dataset at"),
     ],
 )
 def test_bad_input_is_a_clear_error_and_exit_2(tmp_path, monkeypatch, capsys, argv, message):
     monkeypatch.chdir(tmp_path)
     assert main(argv) == 2
     assert message in capsys.readouterr().err
+
+
+def test_train_recon_takes_the_network_layers_from_the_dataset(tmp_path, capsys):
+    import torch
+
+    out = tmp_path / "unet"
+    argv = ["train", "recon", "--dataset", "fixture", "--epochs", "1", "--batch-size", "4", "--width", "8"]
+    assert main([*argv, "--out-dir", str(out)]) == 0
+    assert torch.load(out / "model.pt", weights_only=False)["unet"]["layers"] == 2  # the fixture's two layers
+    assert "trained" in capsys.readouterr().out
 
 
 def test_bad_arguments_exit_non_zero(capsys):

@@ -104,7 +104,7 @@ def test_dataset_cli_info_and_verify(capsys):
     assert "4 scenes" in out and "eval: 1/1 scenes built" in out
     assert main(["dataset", "verify", "fixture"]) == 0
     assert main(["dataset", "verify", "no-such-dataset"]) == 2
-    assert "no dataset here" in capsys.readouterr().err
+    assert "no dataset at" in capsys.readouterr().err
 
 
 def test_uram150_plan_follows_the_benchmark_protocol():

@@ -23,6 +23,8 @@ from uram_sim.city.tiling import TilingConfig, tile_city
 from uram_sim.fileio import atomic_write_text
 from uram_sim.training_log import write_training_log
 
+DATASET_LAYOUTS = ("uram-150", "fixture")  # the plans `dataset build` knows: the paper's, and a tiny one for tests
+
 
 class UsageError(Exception):
     """A bad command-line value; the message says which and how to fix it."""
@@ -276,9 +278,20 @@ def cmd_bench_sim(args: argparse.Namespace) -> None:
 def cmd_dataset_build(args: argparse.Namespace) -> None:
     from dataclasses import replace
 
-    from uram_sim.radio.dataset import DatasetConfig, Quality, build_dataset, fixture_config
+    from uram_sim.radio.dataset import DATASETS_DIR, DatasetConfig, Quality, build_dataset, fixture_config
 
-    cfg = fixture_config() if args.name == "fixture" else DatasetConfig(name=args.name)
+    folder = Path(args.out_dir) if args.out_dir else None
+    existing = (folder or DATASETS_DIR / args.name) / "manifest.json"
+    layout = args.layout or (args.name if args.name in DATASET_LAYOUTS else None)
+    if layout is None and not existing.is_file():
+        # a typo would otherwise plan (and start tracing) a new full-size dataset
+        raise UsageError(
+            f"--name {args.name!r}: no dataset at {existing.parent} to continue, and {args.name!r} is not a "
+            f"layout ({', '.join(DATASET_LAYOUTS)}). Check the name (built: {_built_datasets()}), "
+            f"or plan a new dataset of that name with --layout uram-150 or --layout fixture"
+        )
+    cfg = fixture_config() if layout == "fixture" else DatasetConfig()
+    cfg = replace(cfg, name=args.name)
     if args.tx_per_scene is not None or args.samples is not None:
         quality = {
             k: Quality(
@@ -289,10 +302,8 @@ def cmd_dataset_build(args: argparse.Namespace) -> None:
             for k, q in cfg.quality.items()
         }
         cfg = replace(cfg, quality=quality)
-    folder = Path(args.out_dir) if args.out_dir else None
-    from uram_sim.radio.dataset import DATASETS_DIR, load_manifest
+    from uram_sim.radio.dataset import load_manifest
 
-    existing = (folder or DATASETS_DIR / cfg.name) / "manifest.json"
     if args.samples and existing.is_file():
         planned = {s["samples_per_tx"] for s in load_manifest(existing.parent)["scenes"]}
         if planned != {int(args.samples)}:
@@ -318,9 +329,9 @@ def cmd_dataset_build(args: argparse.Namespace) -> None:
 
 
 def cmd_dataset_info(args: argparse.Namespace) -> None:
-    from uram_sim.radio.dataset import dataset_dir, dataset_summary, load_manifest
+    from uram_sim.radio.dataset import dataset_summary, load_manifest
 
-    folder = dataset_dir(args.name)
+    folder = _dataset_folder(args.name, "dataset")
     manifest = load_manifest(folder)
     print(
         f"{manifest['name']} ({folder}): {len(manifest['scenes'])} scenes, {len(manifest['episodes'])} episodes, "
@@ -336,9 +347,9 @@ def cmd_dataset_info(args: argparse.Namespace) -> None:
 
 
 def cmd_dataset_verify(args: argparse.Namespace) -> None:
-    from uram_sim.radio.dataset import dataset_dir, verify_dataset
+    from uram_sim.radio.dataset import verify_dataset
 
-    for line in verify_dataset(dataset_dir(args.name), require_complete=not args.partial):
+    for line in verify_dataset(_dataset_folder(args.name, "dataset"), require_complete=not args.partial):
         print(line)
     print("ok")
 
@@ -357,6 +368,7 @@ def _given(**settings: Any) -> dict[str, Any]:
 
 
 def cmd_train_recon(args: argparse.Namespace) -> None:
+    from uram_sim.radio.dataset import load_manifest
     from uram_sim.recon.free_space import FreeSpaceConfig
     from uram_sim.recon.train import TrainConfig, recalibrate, train_bayes_unet
     from uram_sim.recon.unet import UNetConfig
@@ -382,6 +394,8 @@ def cmd_train_recon(args: argparse.Namespace) -> None:
         train_scenes=args.train_scenes,
         **_given(floor_share=args.floor_share),
         unet=UNetConfig(
+            # the network's altitude channels are the dataset's layers
+            layers=len(load_manifest(_dataset_folder(args.dataset, "--dataset"))["grid"]["layer_heights_m"]),
             width=args.width,
             multipliers=args.multipliers or UNetConfig.multipliers,
             fill_sigmas=() if args.no_fill else UNetConfig.fill_sigmas,
@@ -705,7 +719,17 @@ def build_parser() -> argparse.ArgumentParser:
         dest="dataset_verb", required=True
     )
     dbuild = dataset.add_parser("build", help="plan and trace a dataset (resumable)")
-    dbuild.add_argument("--name", default="uram-150", help="uram-150 (the paper's layout) or fixture (tiny, for tests)")
+    dbuild.add_argument(
+        "--name",
+        default="uram-150",
+        help="the dataset to plan or continue: uram-150 (the paper's layout), fixture (tiny, for tests), "
+        "or a name of your own with --layout",
+    )
+    dbuild.add_argument(
+        "--layout",
+        choices=DATASET_LAYOUTS,
+        help="scenes, splits and ray budgets of a new dataset (default: the layout --name names)",
+    )
     dbuild.add_argument("--out-dir", help="folder (default: assets/datasets/<name>)")
     dbuild.add_argument(
         "--tx-per-scene",
@@ -904,6 +928,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         # bad names and unwritable paths are found before any work, not after an episode, a
         # training run or the loading of a dataset's maps
         _check_parts(args)
+        if isinstance(getattr(args, "dataset", None), str):
+            _dataset_folder(args.dataset, "--dataset")
         _check_outputs(args)
         args.func(args)
     except (CityError, UsageError, ValueError, RuntimeError) as err:
@@ -924,6 +950,31 @@ _OUTPUT_FILE_FLAGS = ("out", "json_out", "markdown_out", "summary_out", "traject
 
 def _flag(attr: str) -> str:
     return "--" + attr.replace("_", "-")
+
+
+def _built_datasets() -> str:
+    """The names of the datasets under ``assets/datasets``, for messages."""
+    from uram_sim.radio.dataset import DATASETS_DIR
+
+    return ", ".join(sorted(p.parent.name for p in DATASETS_DIR.glob("*/manifest.json"))) or "none"
+
+
+def _dataset_folder(value: str, flag: str) -> Path:
+    """The folder of the built dataset that ``flag`` names (a name under ``assets/datasets``
+    or a folder), or a message that says how to build it."""
+    from uram_sim.radio.dataset import dataset_dir
+
+    folder = dataset_dir(value)
+    if (folder / "manifest.json").is_file():
+        return folder
+    if folder.name != value:
+        build = f"--out-dir {value}"
+    else:
+        build = f"--name {value}" + ("" if value in DATASET_LAYOUTS else " --layout uram-150")
+    raise UsageError(
+        f"{flag} {value!r}: no dataset at {folder} (no manifest.json); built: {_built_datasets()}. "
+        f"Check the name, or plan and trace one with `uram-sim dataset build {build}`"
+    )
 
 
 def _check_parts(args: argparse.Namespace) -> None:
