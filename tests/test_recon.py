@@ -22,7 +22,16 @@ from uram_sim.recon.train import (
     train_bayes_unet,
     train_config_from_doc,
 )
-from uram_sim.recon.unet import BayesianUNet, SparseFill, UNetConfig, _dropout, gaussian_nll
+from uram_sim.recon.unet import (
+    SCHEDULE_TRIALS,
+    BayesianUNet,
+    PassGroups,
+    ScheduleTimer,
+    SparseFill,
+    UNetConfig,
+    _dropout,
+    gaussian_nll,
+)
 
 GRID = GridSpec(cell_m=8.0, shape=(25, 25), layer_heights_m=(10.0, 30.0))
 
@@ -388,6 +397,55 @@ def test_mc_dropout_draws_from_the_reconstructors_own_seeded_generator(fixture_m
     torch.set_rng_state(global_state)
     rec.reconstruct(obs)
     assert torch.equal(torch.get_rng_state(), global_state)  # nor does it draw from torch's
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_the_pass_schedules_give_the_same_prediction(threads):
+    """One batch of all the passes draws each group's masks from the group's own generator,
+    so it predicts what the groups run apart predict (bit for bit on the machines measured)."""
+    torch.manual_seed(0)
+    net = BayesianUNet(UNetConfig(layers=2, width=8)).to(memory_format=torch.channels_last)
+    x = torch.rand(6, 25, 25)
+    x[2:4] = (torch.rand(2, 25, 25) < 0.05).float()
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(threads)
+        for samples in (5, 1):  # uneven groups (3 and 2 passes), and a single pass
+            grouped, batched, auto = (
+                net.predict(x, samples, generator=torch.Generator().manual_seed(3), schedule=schedule)
+                for schedule in ("groups", "batch", "auto")
+            )
+            for a, b, c in zip(grouped, batched, auto, strict=True):
+                assert torch.allclose(a, b, rtol=0, atol=1e-6) and torch.allclose(a, c, rtol=0, atol=1e-6)
+    finally:
+        torch.set_num_threads(before)
+    with pytest.raises(ValueError, match="schedule must be one of"):
+        net.predict(x, 5, schedule="parallel")
+
+
+def test_dropout_over_pass_groups_draws_each_groups_masks_from_its_generator():
+    x = torch.rand(5, 4, 7, 7).add_(0.5).contiguous(memory_format=torch.channels_last)
+    groups = PassGroups((3, 2), (torch.Generator().manual_seed(1), torch.Generator().manual_seed(2)))
+    together = _dropout(x, 0.1, groups)
+    apart = [
+        _dropout(x[:3], 0.1, torch.Generator().manual_seed(1)),
+        _dropout(x[3:], 0.1, torch.Generator().manual_seed(2)),
+    ]
+    assert torch.equal(together, torch.cat(apart))
+    with pytest.raises(ValueError, match="for a batch of 5"):
+        _dropout(x, 0.1, PassGroups((3, 3), (*groups.generators, torch.Generator())))
+
+
+def test_the_schedule_timer_times_both_schedules_then_keeps_the_faster():
+    timer, key = ScheduleTimer(), (10, 2, False, (10, 50, 50))
+    picked = []
+    for _ in range(2 * SCHEDULE_TRIALS):
+        picked.append(timer.pick(key))
+        timer.record(key, picked[-1], 0.020 if picked[-1] == "groups" else 0.015)
+    assert picked.count("groups") == picked.count("batch") == SCHEDULE_TRIALS
+    assert timer.pick(key) == "batch"
+    timer.record(key, "batch", 9.0)  # once both are timed, a slow call does not change the choice
+    assert timer.pick(key) == "batch" and timer.pick((5, 1, False, (10, 50, 50))) == "groups"
 
 
 @pytest.mark.parametrize("layout", [torch.contiguous_format, torch.channels_last])

@@ -10,7 +10,7 @@ import torch
 from uram_sim.memory import retain_freed_heap
 from uram_sim.recon.belief import Belief, Observation
 from uram_sim.recon.registry import register_reconstructor
-from uram_sim.recon.unet import BayesianUNet, UNetConfig, native_bf16
+from uram_sim.recon.unet import PASS_SCHEDULES, BayesianUNet, UNetConfig, native_bf16
 
 PRECISIONS = ("auto", "fp32", "bf16")
 DEFAULT_MODEL = Path(__file__).resolve().parents[2] / "agents" / "bayes_unet" / "model.pt"
@@ -44,6 +44,9 @@ class BayesUNetReconstructor:
             bfloat16 where the CPU has it in hardware (:func:`~uram_sim.recon.unet.native_bf16`).
         seed: Seed of the MC-dropout masks; :meth:`seed` restarts them (the environment does
             so at every reset, from the episode's seed).
+        schedule: How the passes run (:meth:`~uram_sim.recon.unet.BayesianUNet.predict`):
+            ``"auto"`` times both ways on the first calls and keeps the faster; every schedule
+            gives the same belief.
 
     Constructing one makes glibc keep freed memory for reuse in this process
     (:func:`~uram_sim.memory.retain_freed_heap`): a prediction otherwise spends a fifth of its
@@ -59,9 +62,13 @@ class BayesUNetReconstructor:
         threads: int | None = None,
         precision: str = "auto",
         seed: int = 0,
+        schedule: str = "auto",
     ) -> None:
         if precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+        if schedule not in PASS_SCHEDULES:
+            raise ValueError(f"schedule must be one of {PASS_SCHEDULES}, got {schedule!r}")
+        self.schedule = schedule
         self.bf16 = precision == "bf16" or (precision == "auto" and native_bf16())
         if threads is not None:
             torch.set_num_threads(threads)
@@ -80,7 +87,9 @@ class BayesUNetReconstructor:
 
     def reconstruct(self, observation: Observation) -> Belief:
         x = torch.from_numpy(observation.network_input())
-        mean, epistemic, aleatoric = self.model.predict(x, self.samples, bf16=self.bf16, generator=self.generator)
+        mean, epistemic, aleatoric = self.model.predict(
+            x, self.samples, bf16=self.bf16, generator=self.generator, schedule=self.schedule
+        )
         return Belief(
             mean.numpy().astype(np.float32),
             epistemic.numpy().astype(np.float32),

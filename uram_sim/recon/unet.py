@@ -20,6 +20,8 @@ from __future__ import annotations
 import functools
 import math
 import os
+import statistics
+import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
@@ -139,12 +141,36 @@ class SparseFill(nn.Module):
         return torch.stack([fill, d], dim=2).permute(0, 3, 2, 1, 4, 5).reshape(b, -1, h, w)
 
 
-def _dropout(x: torch.Tensor, p: float, generator: torch.Generator | None = None) -> torch.Tensor:
+@dataclass(frozen=True)
+class PassGroups:
+    """A batch of MC passes cut into consecutive groups, each drawing its dropout masks from a
+    generator of its own: run as one batch, the passes get the masks they would get with each
+    group run as a batch apart (:meth:`BayesianUNet.predict`).
+
+    Attributes:
+        counts: Passes per group, in batch order.
+        generators: One generator per group.
+    """
+
+    counts: tuple[int, ...]
+    generators: tuple[torch.Generator, ...]
+
+
+def _random_int16(n: int, generator: torch.Generator | None, device: torch.device) -> torch.Tensor:
+    """``n`` uniform 16-bit integers: four from each 64-bit draw of ``generator``."""
+    bits = torch.empty((n + 3) // 4, dtype=torch.int64, device=device)
+    # the full 64-bit range: a bare ``random_()`` stops at 2^63 - 1, whose top 16 bits are never negative
+    return bits.random_(-(2**63), None, generator=generator).view(torch.int16)[:n]
+
+
+def _dropout(x: torch.Tensor, p: float, generator: torch.Generator | PassGroups | None = None) -> torch.Tensor:
     """Inverted dropout at rate ``p`` (quantised to 1/65536), several times faster on CPU than
     ``F.dropout``, whose per-element Bernoulli draws were a fifth of an S = 10 prediction.
 
     Each 64-bit draw of ``generator`` (torch's default one if ``None``) gives four 16-bit
-    integers ``b``, laid out in ``x``'s own memory order (channels-last included). A cell is
+    integers ``b``, laid out in ``x``'s own memory order (channels-last included). With
+    :class:`PassGroups`, each group of the batch draws its own from its generator (the batch is
+    the outermost axis of both layouts, so a group's cells are one run of memory). A cell is
     kept where ``b`` is at least the threshold; its factor ``clamp(b − threshold + 1, 0, 1) /
     (1 − p)`` is formed in float32 arithmetic, exactly 0 or 1 / (1 − p), because comparing and
     masking 16-bit integers took twice as long.
@@ -152,9 +178,14 @@ def _dropout(x: torch.Tensor, p: float, generator: torch.Generator | None = None
     if not (x.is_contiguous() or x.is_contiguous(memory_format=torch.channels_last)):
         x = x.contiguous()
     n = x.numel()
-    bits = torch.empty((n + 3) // 4, dtype=torch.int64, device=x.device)
-    # the full 64-bit range: a bare ``random_()`` stops at 2^63 - 1, whose top 16 bits are never negative
-    bits = bits.random_(-(2**63), None, generator=generator).view(torch.int16)[:n]
+    if isinstance(generator, PassGroups):
+        if sum(generator.counts) != x.shape[0]:
+            raise ValueError(f"pass groups of {generator.counts} passes for a batch of {x.shape[0]}")
+        per_pass = n // x.shape[0]
+        groups = zip(generator.counts, generator.generators, strict=True)
+        bits = torch.cat([_random_int16(count * per_pass, g, x.device) for count, g in groups])
+    else:
+        bits = _random_int16(n, generator, x.device)
     threshold = round(p * 65536) - 32768
     # float32 whatever ``x`` is: bfloat16 does not hold every 16-bit integer
     factor = bits.to(torch.float32).sub_(threshold - 1).clamp_(0.0, 1.0).mul_(1.0 / (1.0 - p))
@@ -172,14 +203,14 @@ class MCDropout(nn.Module):
         self.mc = False
         self.generator: torch.Generator | None = None  # None: torch's default generator
 
-    def forward(self, x: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, generator: torch.Generator | PassGroups | None = None) -> torch.Tensor:
         """Dropout of ``x``, its masks from ``generator`` if given, else from the module's own."""
         if self.p <= 0 or not (self.training or self.mc):
             return x
         return _dropout(x, self.p, generator if generator is not None else self.generator)
 
 
-def _run_block(block: nn.Sequential, x: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
+def _run_block(block: nn.Sequential, x: torch.Tensor, generator: torch.Generator | PassGroups | None) -> torch.Tensor:
     """A stage's layers on ``x``, its dropout drawing from ``generator`` (``None``: the module's own)."""
     for layer in block:
         x = layer(x, generator) if isinstance(layer, MCDropout) else layer(x)
@@ -221,6 +252,7 @@ class BayesianUNet(nn.Module):
         )
         self.mean_head = nn.Conv2d(widths[0], cfg.layers, 1)
         self.logvar_head = nn.Conv2d(widths[0], cfg.layers, 1)
+        self._schedule_timer = ScheduleTimer()
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         return self._body(self._with_fill(x))
@@ -251,7 +283,7 @@ class BayesianUNet(nn.Module):
         return FreeSpaceMaps(*(torch.stack(group).to(x.dtype) for group in zip(*maps, strict=True)))
 
     def _body(
-        self, x: torch.Tensor, passes: int | None = None, generator: torch.Generator | None = None
+        self, x: torch.Tensor, passes: int | None = None, generator: torch.Generator | PassGroups | None = None
     ) -> tuple[torch.Tensor, torch.Tensor]:
         return self._heads(self.features(x, passes, generator))
 
@@ -266,7 +298,7 @@ class BayesianUNet(nn.Module):
         return torch.sigmoid(mean), logvar.clamp(*LOGVAR_RANGE)  # the normalised unit lives in [0, 1]
 
     def features(
-        self, x: torch.Tensor, passes: int | None = None, generator: torch.Generator | None = None
+        self, x: torch.Tensor, passes: int | None = None, generator: torch.Generator | PassGroups | None = None
     ) -> torch.Tensor:
         """The last decoder stage's output ``(B, width, H, W)`` for the full input (fills included).
 
@@ -299,44 +331,66 @@ class BayesianUNet(nn.Module):
 
     @torch.no_grad()
     def predict(
-        self, x: torch.Tensor, samples: int = 10, bf16: bool = False, generator: torch.Generator | None = None
+        self,
+        x: torch.Tensor,
+        samples: int = 10,
+        bf16: bool = False,
+        generator: torch.Generator | None = None,
+        schedule: str = "auto",
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """MC-dropout prediction for ``x`` ``(C, H, W)``: mean, epistemic and aleatoric variance ``(L, H, W)``.
 
-        The ``samples`` stochastic passes run as :data:`PASS_GROUPS` batches in channels-last
-        layout (about half the time of the default layout for these small maps on CPU), each
-        group with its own dropout generator seeded from ``generator`` (torch's default
-        generator if ``None``): a caller that owns one gets the same prediction for the same
-        input and generator state, whatever the CPU's threads. With as many torch threads as
-        groups, the groups run side by side, one thread each: on a two-core AVX2 CPU that took an
-        S = 10 prediction from 23 to 18 ms (timed alternately), where two threads on one batch
-        of ten scale poorly. With
-        ``bf16`` the convolutions run in bfloat16 (see :func:`native_bf16`); the fills, the
+        The ``samples`` stochastic passes fall into :data:`PASS_GROUPS` groups, each with its
+        own dropout generator seeded from ``generator`` (torch's default generator if
+        ``None``), and run in channels-last layout (about half the time of the default layout
+        for these small maps on CPU). ``schedule`` says how they run; every schedule gives the
+        same masks, and the same prediction (bit for bit on the machines measured):
+
+        - ``"groups"``: each group as a batch of its own. With as many torch threads as
+          groups they run side by side, one thread each: on session 15's two-core AVX2 CPU
+          that took an S = 10 prediction from 23 to 18 ms, where two threads on one batch of
+          ten scaled poorly.
+        - ``"batch"``: all passes as one batch on all threads. On session 27's two-core
+          AVX-512 CPU that took 0.67–0.75 × the time of ``"groups"`` (12 rounds alternated).
+        - ``"auto"``: each of the two on :data:`SCHEDULE_TRIALS` calls, alternately, then the
+          one whose median was shorter, per (samples, threads, precision, input shape).
+
+        With ``bf16`` the convolutions run in bfloat16 (see :func:`native_bf16`); the fills, the
         heads' outputs and the reduction over the passes stay in float32.
         """
+        if schedule not in PASS_SCHEDULES:
+            raise ValueError(f"schedule must be one of {PASS_SCHEDULES}, got {schedule!r}")
         was_training = self.training
         self.eval()
         self.set_mc(True)
         groups = [len(g) for g in torch.arange(samples).tensor_split(min(PASS_GROUPS, samples))]
         seeds = torch.randint(0, 2**62, (len(groups),), generator=generator).tolist()
+        threads = torch.get_num_threads()
+        key = (samples, threads, bf16, tuple(x.shape))
+        chosen = self._schedule_timer.pick(key) if schedule == "auto" else schedule
 
-        def passes(count: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
+        def passes(count: int, masks: torch.Generator | PassGroups) -> tuple[torch.Tensor, torch.Tensor]:
             # grad mode and autocast are per thread: set here, where the passes run
             with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-                mean, logvar = self._body(inputs, passes=count, generator=torch.Generator().manual_seed(seed))
+                mean, logvar = self._body(inputs, passes=count, generator=masks)
             return mean.float().contiguous(), logvar.float().contiguous()
 
-        threads = torch.get_num_threads()
         try:
-            # the fills and the stem's convolutions are deterministic: computed once per group,
-            # then its passes share them (computing the stem once for both groups, on both
+            # the fills and the stem's convolutions are deterministic: computed once, then
+            # the passes share them (computing the stem once for both groups, on both
             # threads before they start, was slower: 25–35 against 21–26 ms, alternately)
             inputs = self._with_fill(x.unsqueeze(0)).contiguous(memory_format=torch.channels_last)
-            if len(groups) > 1 and threads >= len(groups):
+            generators = [torch.Generator().manual_seed(seed) for seed in seeds]
+            started = time.perf_counter()
+            if chosen == "batch":
+                outputs = [passes(samples, PassGroups(tuple(groups), tuple(generators)))]
+            elif len(groups) > 1 and threads >= len(groups):
                 torch.set_num_threads(threads // len(groups))
-                outputs = list(_pass_pool().map(passes, groups, seeds))
+                outputs = list(_pass_pool().map(passes, groups, generators))
             else:
-                outputs = [passes(count, seed) for count, seed in zip(groups, seeds, strict=True)]
+                outputs = [passes(count, g) for count, g in zip(groups, generators, strict=True)]
+            if schedule == "auto":
+                self._schedule_timer.record(key, chosen, time.perf_counter() - started)
         finally:
             torch.set_num_threads(threads)
             self.set_mc(False)
@@ -348,7 +402,32 @@ class BayesianUNet(nn.Module):
         return average, (mean - average).square().mean(0), logvar.exp().mean(0)
 
 
-PASS_GROUPS = 2  # batches the S passes of :meth:`BayesianUNet.predict` run as
+PASS_GROUPS = 2  # groups of the S passes of :meth:`BayesianUNet.predict`, each with its dropout generator
+PASS_SCHEDULES = ("auto", "groups", "batch")  # how :meth:`BayesianUNet.predict` runs them
+SCHEDULE_TRIALS = 4  # timed calls of each schedule before ``"auto"`` keeps the faster
+
+
+class ScheduleTimer:
+    """Times the two schedules of :meth:`BayesianUNet.predict` on its first calls and then
+    keeps the faster: which is faster depends on the machine (see ``predict``), and both
+    give the same prediction, so the choice moves only the time."""
+
+    def __init__(self) -> None:
+        self.seconds: dict[tuple, dict[str, list[float]]] = {}
+
+    def pick(self, key: tuple) -> str:
+        """The schedule for the next call with ``key``: the less-timed one until each has
+        :data:`SCHEDULE_TRIALS` calls, then the one with the shorter median."""
+        times = self.seconds.setdefault(key, {"groups": [], "batch": []})
+        if min(len(t) for t in times.values()) < SCHEDULE_TRIALS:
+            return min(times, key=lambda name: len(times[name]))
+        return min(times, key=lambda name: statistics.median(times[name]))
+
+    def record(self, key: tuple, schedule: str, seconds: float) -> None:
+        """Note a call's time [s] while the schedules are still being timed."""
+        times = self.seconds.setdefault(key, {"groups": [], "batch": []})[schedule]
+        if len(times) < SCHEDULE_TRIALS:
+            times.append(seconds)
 
 
 @functools.lru_cache(maxsize=1)
