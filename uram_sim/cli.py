@@ -368,7 +368,7 @@ def _given(**settings: Any) -> dict[str, Any]:
 
 
 def cmd_train_recon(args: argparse.Namespace) -> None:
-    from uram_sim.radio.dataset import load_manifest
+    from uram_sim.radio.dataset import dataset_dir, load_manifest
     from uram_sim.recon.free_space import FreeSpaceConfig
     from uram_sim.recon.train import TrainConfig, recalibrate, train_bayes_unet
     from uram_sim.recon.unet import UNetConfig
@@ -394,8 +394,8 @@ def cmd_train_recon(args: argparse.Namespace) -> None:
         train_scenes=args.train_scenes,
         **_given(floor_share=args.floor_share),
         unet=UNetConfig(
-            # the network's altitude channels are the dataset's layers
-            layers=len(load_manifest(_dataset_folder(args.dataset, "--dataset"))["grid"]["layer_heights_m"]),
+            # the network's altitude channels are the dataset's layers (main() checked the dataset)
+            layers=len(load_manifest(dataset_dir(args.dataset))["grid"]["layer_heights_m"]),
             width=args.width,
             multipliers=args.multipliers or UNetConfig.multipliers,
             fill_sigmas=() if args.no_fill else UNetConfig.fill_sigmas,
