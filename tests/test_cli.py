@@ -70,6 +70,26 @@ def test_train_recon_takes_the_network_layers_from_the_dataset(tmp_path, capsys)
     assert "trained" in capsys.readouterr().out
 
 
+def test_dataset_build_continues_a_dataset_as_it_was_planned(tmp_path, monkeypatch, capsys):
+    import shutil
+
+    import uram_sim.radio.dataset as dataset
+
+    folder = tmp_path / "mine"
+    folder.mkdir()
+    shutil.copy(dataset.DATASETS_DIR / "fixture" / "manifest.json", folder)  # planned as the fixture, nothing traced
+    argv = ["dataset", "build", "--name", "mine", "--out-dir", str(folder)]
+    assert main([*argv, "--layout", "uram-150"]) == 2
+    assert "was planned with another layout (its seed, real_sources" in capsys.readouterr().err
+    planned = []
+    fake_build = lambda cfg, *a, **k: planned.append(cfg) or {"name": "mine", "scenes": []}  # noqa: E731
+    monkeypatch.setattr(dataset, "build_dataset", fake_build)
+    for layout in ([], ["--layout", "fixture"]):
+        assert main(argv + layout) == 0
+    # its own two transmitters per scene, not the ten of uram-150's defaults
+    assert [cfg.quality == dataset.fixture_config().quality for cfg in planned] == [True, True]
+
+
 def test_bad_arguments_exit_non_zero(capsys):
     with pytest.raises(SystemExit) as err:
         main(["city", "generate", "--style", "suburb", "--out", "x.json"])

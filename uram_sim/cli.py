@@ -276,7 +276,7 @@ def cmd_bench_sim(args: argparse.Namespace) -> None:
 
 
 def cmd_dataset_build(args: argparse.Namespace) -> None:
-    from dataclasses import replace
+    from dataclasses import fields, replace
 
     from uram_sim.radio.dataset import DATASETS_DIR, DatasetConfig, Quality, build_dataset, fixture_config
 
@@ -290,8 +290,29 @@ def cmd_dataset_build(args: argparse.Namespace) -> None:
             f"layout ({', '.join(DATASET_LAYOUTS)}). Check the name (built: {_built_datasets()}), "
             f"or plan a new dataset of that name with --layout uram-150 or --layout fixture"
         )
-    cfg = fixture_config() if layout == "fixture" else DatasetConfig()
-    cfg = replace(cfg, name=args.name)
+    from uram_sim.radio.dataset import load_manifest, manifest_config
+
+    cfg = replace(fixture_config() if layout == "fixture" else DatasetConfig(), name=args.name)
+    if existing.is_file():
+        # a dataset goes on as it was planned (its own ray budgets), not as a layout's defaults would
+        manifest = load_manifest(existing.parent)
+        planned = replace(manifest_config(manifest), name=args.name)
+        layout_fields = [f.name for f in fields(cfg) if f.name != "quality"]  # budgets may be raised by flags
+        differ = [name for name in layout_fields if getattr(cfg, name) != getattr(planned, name)]
+        if args.layout and differ:
+            raise UsageError(
+                f"--layout {args.layout}: {existing.parent} was planned with another layout (its "
+                f"{', '.join(differ)} differ). Leave --layout out to continue it, or build the new "
+                "layout under another --name or --out-dir"
+            )
+        rays = {s["samples_per_tx"] for s in manifest["scenes"]}
+        if args.samples and rays != {int(args.samples)}:
+            raise UsageError(
+                f"{existing.parent} was planned with {sorted(rays)} rays per transmitter; a build "
+                f"cannot change that (--samples {args.samples:g}). Build a new dataset with --name "
+                "or --out-dir, or leave --samples out to continue this one"
+            )
+        cfg = planned
     if args.tx_per_scene is not None or args.samples is not None:
         quality = {
             k: Quality(
@@ -302,16 +323,6 @@ def cmd_dataset_build(args: argparse.Namespace) -> None:
             for k, q in cfg.quality.items()
         }
         cfg = replace(cfg, quality=quality)
-    from uram_sim.radio.dataset import load_manifest
-
-    if args.samples and existing.is_file():
-        planned = {s["samples_per_tx"] for s in load_manifest(existing.parent)["scenes"]}
-        if planned != {int(args.samples)}:
-            raise UsageError(
-                f"{existing.parent} was planned with {sorted(planned)} rays per transmitter; a build "
-                f"cannot change that (--samples {args.samples:g}). Build a new dataset with --name "
-                "or --out-dir, or leave --samples out to continue this one"
-            )
     manifest = build_dataset(
         cfg,
         folder,
