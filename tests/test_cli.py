@@ -47,6 +47,8 @@ def test_import_osm_writes_city_tiles_and_summary(tmp_path, helsinki_pbf, capsys
         (["render", "--reconstructor", "bayes_unet@missing.pt"], "its weights file missing.pt does not exist"),
         (["city", "generate", "--out", "/proc/no/c.json"], "--out /proc/no/c.json: cannot make the folder"),
         (["city", "mesh", "procedural:midrise:0", "--out", "c.ply", "--format", "glb"], "should end in .glb"),
+        (["fly", "--city", "procedural:midrise:1", "--waypoints", "0,0,10;9,9,-1"], "is not above the ground"),
+        (["fly", "--city", "procedural:midrise:1", "--waypoints", "32.9,51,5;9,9,20"], "inside building 'p0'"),
         # a mistyped dataset name is not planned as a new full-size dataset
         (["dataset", "build", "--name", "uram-15"], "'uram-15' is not a layout (uram-150, fixture)"),
         (["dataset", "info", "uram-15"], "`uram-sim dataset build --name uram-15 --layout uram-150`"),

@@ -220,6 +220,15 @@ def cmd_fly(args: argparse.Namespace) -> None:
         if len(waypoints) < 2:
             raise UsageError("give --start x,y,z, or at least two waypoints (the first is the start)")
         start, waypoints = waypoints[0], waypoints[1:]
+    below = [p for p in (start, *waypoints) if p[2] <= 0]
+    if below:
+        raise UsageError(f"{below[0]} is not above the ground: give each point a height z > 0 m")
+    box = cuboid_city(city).box_holding(start)  # the boxes the physics is compiled from
+    if box is not None:
+        raise UsageError(
+            f"the start {start} is inside building {box.building_id!r} (up to {box.z_max_m:g} m): "
+            "start in free space, e.g. above its roof"
+        )
     camera = DepthCameraConfig(backend=args.camera_backend, rate_hz=args.camera_rate_hz)
     scene = compile_scene(city, config=SceneConfig(camera=camera))
     with DroneSim(scene, TrackerConfig(max_speed_mps=args.speed_mps)) as sim:
