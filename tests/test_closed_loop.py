@@ -283,6 +283,13 @@ def test_a_parts_code_digest_covers_what_it_imports_and_not_the_other_parts(tmp_
     assert changed != first  # imported inside a function, still its code
     (package / "helper.py").write_text('"""Scales."""\n\nSCALE = 3  # three\n')
     assert source_digest("mypkg.part") == changed  # documentation is not code
+    (package / "helper.py").write_text('SCALE = 3\nif SCALE < 0:\n    raise ValueError(f"SCALE is {SCALE}")\n')
+    checked = source_digest("mypkg.part")
+    assert checked != changed
+    (package / "helper.py").write_text('SCALE = 3\nif SCALE < 0:\n    raise ValueError("give SCALE >= 0")\n')
+    assert source_digest("mypkg.part") == checked  # nor is an error's message
+    (package / "helper.py").write_text('SCALE = 3\nif SCALE < 0:\n    raise TypeError("give SCALE >= 0")\n')
+    assert source_digest("mypkg.part") != checked  # but what is raised is
     # GP-DKL's code covers the exact GP it conditions with and the GP module it borrows from;
     # the UNet's covers neither, though the registry's loader imports every built-in part
     dkl, unet = RECONSTRUCTORS.code_modules("gp_dkl"), RECONSTRUCTORS.code_modules("bayes_unet")
@@ -327,7 +334,7 @@ def test_registries_name_the_weights_a_part_loads(tmp_path):
     assert PLANNERS.code_digest("ppo@other.zip") == PLANNERS.code_digest("ppo")
     with pytest.raises(ValueError, match="'greedy' has no trained weights"):
         PLANNERS.make("greedy@x.zip")
-    with pytest.raises(ValueError, match="needs a path after '@'"):
+    with pytest.raises(ValueError, match="needs a weights file after '@'"):
         reconstructor_weights_file("bayes_unet@")
     with pytest.raises(ValueError, match="also given as path="):
         PLANNERS.weights_file("ppo@a.zip", path="b.zip")

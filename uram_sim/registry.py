@@ -70,9 +70,10 @@ class Registry:
         if not at:
             return name, kwargs
         arg = self._weights_args.get(name)
-        if arg is None or not path:
-            reason = "has no trained weights" if arg is None else "needs a path after '@'"
-            raise ValueError(f"{spec!r}: the {self.kind} {name!r} {reason}; write {name!r} or {name + '@PATH'!r}")
+        if arg is None:
+            raise ValueError(f"{spec!r}: the {self.kind} {name!r} has no trained weights to load; write {name!r}")
+        if not path:
+            raise ValueError(f"{spec!r}: the {self.kind} {name!r} needs a weights file after '@'; write '{name}@PATH'")
         if arg in kwargs:
             raise ValueError(f"{spec!r}: its weights are also given as {arg}={kwargs[arg]!r}; give them once")
         return name, {**kwargs, arg: path}
@@ -138,8 +139,9 @@ class Registry:
 
 def source_digest(module: str, skip: tuple[tuple[str, str], ...] = ()) -> str:
     """SHA-256 over the code of :func:`source_modules`: each file's syntax tree without its
-    docstrings (comments and layout are not in it), so an edit to the documentation does not
-    count as a change of code. Files are read anew when they change on disk."""
+    docstrings and without the arguments of its ``raise`` statements (comments and layout are
+    not in it either), so an edit to the documentation or to an error's message does not count
+    as a change of code: neither changes a result. Files are read anew when they change on disk."""
     h = hashlib.sha256()
     for name, path in sorted(source_modules(module, skip).items()):
         stat = path.stat()
@@ -149,9 +151,11 @@ def source_digest(module: str, skip: tuple[tuple[str, str], ...] = ()) -> str:
 
 @functools.lru_cache(maxsize=1024)
 def _code_of(path: Path, mtime_ns: int, size: int) -> bytes:
-    """The syntax tree of a source file without its docstrings, as text."""
+    """The syntax tree of a source file without its docstrings and its errors' messages, as text."""
     tree = ast.parse(path.read_bytes())
     for node in ast.walk(tree):
+        if isinstance(node, ast.Raise) and isinstance(node.exc, ast.Call):
+            node.exc.args, node.exc.keywords = [], []  # what is raised stays code, what it says is not
         body = getattr(node, "body", None)
         if (
             isinstance(node, ast.Module | ast.ClassDef | ast.FunctionDef | ast.AsyncFunctionDef)

@@ -89,9 +89,15 @@ def sample_candidates(
     if len(accepted) < cfg.candidates and cfg.fill_from_safe_voxels:
         fill = _flyable(pos, _safe_points(pos, occupancy, cfg, rng), occupancy, extent_m, cfg)
         accepted = np.concatenate([accepted, fill[: cfg.candidates - len(accepted)]])
-    points = np.tile(pos, (cfg.candidates, 1))
+    return _candidate_rows(pos, accepted, cfg.candidates)
+
+
+def _candidate_rows(pos: np.ndarray, accepted: np.ndarray, rows: int) -> Candidates:
+    """``rows`` candidates: the ``accepted`` points ``(k, 3)`` first, valid; the drone's
+    position ``pos`` in the rest, invalid."""
+    points = np.tile(pos, (rows, 1))
     points[: len(accepted)] = accepted
-    valid = np.zeros(cfg.candidates, bool)
+    valid = np.zeros(rows, bool)
     valid[: len(accepted)] = True
     return Candidates(points, valid)
 
@@ -153,8 +159,5 @@ def way_back(position_m: np.ndarray, came_from_m: np.ndarray, occupancy: Occupan
     pos, back = np.asarray(position_m, float), np.asarray(came_from_m, float)
     mid = 0.5 * (pos + back)
     halves_free = occupancy.segments_are_free(np.stack([pos, back]), np.stack([mid, mid]), cfg.margin_m, cfg.escape_m)
-    points = np.tile(pos, (cfg.candidates, 1))
-    valid = np.zeros(cfg.candidates, bool)
-    if halves_free.all() and np.linalg.norm(back - pos) > 0.0:
-        points[0], valid[0] = back, True
-    return Candidates(points, valid)
+    way_is_open = halves_free.all() and np.linalg.norm(back - pos) > 0.0
+    return _candidate_rows(pos, back[None] if way_is_open else np.empty((0, 3)), cfg.candidates)
