@@ -843,6 +843,17 @@ def test_an_interrupted_offline_benchmark_continues_with_the_rows_of_an_uninterr
     assert scores(alone) == [r for r in scores(whole) if '"reconstructor": "test-global-noise"' in r]
     with pytest.raises(ValueError, match=r"other settings \(config: iid_fractions\).*another --out-dir"):
         run_offline_benchmark(replace(cfg, iid_fractions=(0.1,)), quiet, store_dir=tmp_path)
+    # a store made before a scene was traced further: its fields' places may hold other fields now
+    stamp_file = tmp_path / "fields.stamp.json"
+    stamp = json.loads(stamp_file.read_text())
+    retraced = sorted(stamp["fields"])[0]
+    stamp["fields"][retraced] = "0" * 64
+    stamp_file.write_text(json.dumps(stamp))
+    with pytest.raises(ValueError, match=rf"other settings \(fields: {retraced}\)"):
+        run_offline_benchmark(cfg, quiet, store_dir=tmp_path)
+    stamp_file.unlink()
+    with pytest.raises(ValueError, match="fields.stamp.json is missing"):
+        run_offline_benchmark(cfg, quiet, store_dir=tmp_path)
 
 
 def test_gp_dkl_pretrains_and_conditions_on_samples(tmp_path, fixture_maps):

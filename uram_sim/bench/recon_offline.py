@@ -39,6 +39,7 @@ from scipy import stats as sps
 from uram_sim.bench.machine import gemm_gflops
 from uram_sim.bench.paired import paired_differences
 from uram_sim.fileio import JsonLinesStore, atomic_write_bytes, atomic_write_csv, atomic_write_text, file_sha256
+from uram_sim.radio.dataset import dataset_dir, load_manifest
 from uram_sim.radio.field import CLIP_DB
 from uram_sim.recon.belief import Observation, calibration_error, interval_coverage
 from uram_sim.recon.masks import block_geometry_mask, iid_radio_mask, scanner_readings, trajectory_radio_mask
@@ -46,6 +47,8 @@ from uram_sim.recon.registry import RECONSTRUCTORS, make_reconstructor, reconstr
 from uram_sim.recon.train import MapSet, load_maps
 from uram_sim.registry import source_digest
 from uram_sim.settings import changed_settings
+
+BENCHMARK_SPLITS = ("rl", "eval")  # the test split: its Stage II scenes and its evaluation scenes
 
 
 @dataclass(frozen=True)
@@ -225,7 +228,7 @@ def run_offline_benchmark(
     Raises:
         ValueError: ``store_dir`` holds fields of a run with other settings, weights or code.
     """
-    maps, grid = load_maps(cfg.dataset, splits=("rl", "eval"))
+    maps, grid = load_maps(cfg.dataset, splits=BENCHMARK_SPLITS)
     picked = benchmark_fields(len(maps.target), cfg.max_maps)
     recs = {name: make_reconstructor(name) for name in cfg.reconstructors}
     store = None
@@ -303,8 +306,10 @@ def seed_reconstructor(reconstructor: Any, seed: int) -> None:
 
 def benchmark_stamp(cfg: OfflineBenchConfig) -> dict[str, Any]:
     """What a stored field's rows were made under: the settings, each reconstructor's weights
-    (SHA-256) and code (:meth:`~uram_sim.registry.Registry.code_digest`), and the code of the
-    benchmark and its masks."""
+    (SHA-256) and code (:meth:`~uram_sim.registry.Registry.code_digest`), the code of the
+    benchmark and its masks, and the built scenes the fields come from (their shards' SHA-256,
+    in the manifest's order): a stored field is known by its place among the built fields, so a
+    scene built or traced further since would give its place to another field."""
     parts = {}
     for name in cfg.reconstructors:
         weights = reconstructor_weights_file(name)
@@ -317,13 +322,25 @@ def benchmark_stamp(cfg: OfflineBenchConfig) -> dict[str, Any]:
         "config": config,
         "reconstructors": parts,
         "benchmark_code": source_digest(__name__, skip=(RECONSTRUCTORS.loader,)),
+        "fields": {
+            s["id"]: s["sha256"]
+            for s in load_manifest(dataset_dir(cfg.dataset))["scenes"]
+            if s["split"] in BENCHMARK_SPLITS and s.get("sha256")
+        },
     }
 
 
 def _check_store_stamp(store_dir: Path, stamp: dict[str, Any], has_fields: bool) -> None:
-    """Write the stamp for a new store; refuse to add to one made under another."""
+    """Write the stamp for a new store; refuse to add to one made under another, or to one
+    whose stamp is gone."""
     path = store_dir / "fields.stamp.json"
-    if has_fields and path.is_file():
+    if has_fields and not path.is_file():
+        raise ValueError(
+            f"{store_dir}/fields.jsonl holds benchmarked fields but {path.name} is missing, so what they were made "
+            f"under is unknown; give this run another --out-dir, or delete {store_dir}/fields.jsonl to benchmark "
+            "every field again"
+        )
+    if has_fields:
         before = json.loads(path.read_text(encoding="utf-8"))
         changed = changed_settings(before, stamp)
         if changed:
