@@ -92,6 +92,25 @@ def test_dataset_build_continues_a_dataset_as_it_was_planned(tmp_path, monkeypat
     assert [cfg.quality == dataset.fixture_config().quality for cfg in planned] == [True, True]
 
 
+def test_a_weights_file_that_does_not_load_is_named_before_any_work(tmp_path, capsys):
+    from uram_sim.recon.spectrum_surveying import DEFAULT_MODEL as SPECTRUM_SURVEYING_MODEL
+
+    (tmp_path / "empty.pt").touch()
+    (tmp_path / "junk.zip").write_text("not a policy")
+    for part, message in (
+        (f"--reconstructor=bayes_unet@{tmp_path / 'empty.pt'}", "(EOFError"),
+        (
+            f"--reconstructor=bayes_unet@{SPECTRUM_SURVEYING_MODEL}",
+            "is not a bayes_unet reconstructor's weights (KeyError",
+        ),
+        (f"--planner=ppo@{tmp_path / 'junk.zip'}", "is not a ppo planner's weights"),
+    ):
+        assert main(["render", part, "--out-dir", str(tmp_path / "out")]) == 2
+        assert message in capsys.readouterr().err
+    assert main(["train", "recon", "--recalibrate", "--out-dir", str(tmp_path / "none")]) == 2
+    assert "no " + str(tmp_path / "none" / "model.pt") + " to recalibrate" in capsys.readouterr().err
+
+
 def test_bad_arguments_exit_non_zero(capsys):
     with pytest.raises(SystemExit) as err:
         main(["city", "generate", "--style", "suburb", "--out", "x.json"])
@@ -105,6 +124,8 @@ def test_bad_arguments_exit_non_zero(capsys):
         ["render", "--budget-km", "inf"],
         ["city", "generate", "--seed", "-1", "--out", "x.json"],
         ["dataset", "build", "--name", "fixture", "--tx-per-scene", "-1"],
+        ["train", "recon", "--floor-share", "50"],
+        ["train", "recon", "--lr", "0"],
     ):
         with pytest.raises(SystemExit) as err:
             main(argv)

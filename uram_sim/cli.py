@@ -43,13 +43,33 @@ def _city_summary(city: City) -> str:
     )
 
 
-def _positive(text: str) -> float:
+def _number(text: str) -> float:
     try:
-        value = float(text)
+        return float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+
+
+def _positive(text: str) -> float:
+    value = _number(text)
     if not (value > 0 and math.isfinite(value)):
         raise argparse.ArgumentTypeError(f"{text!r} must be a positive finite number")
+    return value
+
+
+def _share(text: str) -> float:
+    """An argparse type: a share in [0, 1]."""
+    value = _number(text)
+    if not 0 <= value <= 1:
+        raise argparse.ArgumentTypeError(f"{text!r} must be between 0 and 1 (0.5 for half, not 50)")
+    return value
+
+
+def _positive_share(text: str) -> float:
+    """An argparse type: a share in (0, 1]."""
+    value = _share(text)
+    if value == 0:
+        raise argparse.ArgumentTypeError(f"{text!r} must be a share in (0, 1], e.g. 0.002")
     return value
 
 
@@ -394,7 +414,12 @@ def cmd_train_recon(args: argparse.Namespace) -> None:
     from uram_sim.recon.unet import UNetConfig
 
     if args.recalibrate:
+        from uram_sim.recon.registry import RECONSTRUCTORS
+
         path = Path(args.out_dir) / "model.pt"
+        if not path.is_file():
+            raise UsageError(f"--recalibrate: no {path} to recalibrate; train it first with --out-dir {args.out_dir}")
+        _check_loads(RECONSTRUCTORS, f"bayes_unet@{path}", path, "--recalibrate")
         stats = recalibrate(path, threads=args.threads)
         print(
             f"recalibrated {path}: η = {stats['eta']:.3g}, validation calibration error {stats['ece']:.3f}, "
@@ -781,22 +806,22 @@ def build_parser() -> argparse.ArgumentParser:
     trec.add_argument("--out-dir", default="agents/bayes_unet")
     trec.add_argument("--epochs", type=_count, default=150)
     trec.add_argument("--batch-size", type=_count, default=64)
-    trec.add_argument("--lr", type=float, default=1e-3)
+    trec.add_argument("--lr", type=_positive, default=1e-3)
     trec.add_argument("--width", type=_count, default=16, help="channels of the first UNet stage")
     trec.add_argument(
         "--multipliers",
         type=_multipliers,
         help="channel multipliers of the stem and the four encoder stages (default: 1,1,2,8,8)",
     )
-    trec.add_argument("--trajectory-mask-prob", type=float, default=0.5, help="share of flight-shaped radio masks")
+    trec.add_argument("--trajectory-mask-prob", type=_share, default=0.5, help="share of flight-shaped radio masks")
     trec.add_argument(
         "--iid-keep-min",
-        type=float,
+        type=_positive_share,
         default=None,
         help="i.i.d. masks observe a share drawn log-uniformly from this to the curriculum's rate "
         "(default: the curriculum's rate, as in the paper)",
     )
-    trec.add_argument("--nll-beta", type=float, default=0.5, help="β of the β-NLL (0: the paper's plain NLL)")
+    trec.add_argument("--nll-beta", type=_share, default=0.5, help="β of the β-NLL (0: the paper's plain NLL)")
     trec.add_argument("--no-augment", action="store_true", help="no random rotations / mirrors of the maps")
     trec.add_argument(
         "--no-fill", action="store_true", help="no normalised-convolution front end (the paper's plain inputs)"
@@ -811,7 +836,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     trec.add_argument(
         "--floor-share",
-        type=float,
+        type=_share,
         help="share of the maps whose samples are censored at the scanner's -120 dB floor, as in closed loop "
         "(default 0.5; 0: none)",
     )
@@ -856,10 +881,10 @@ def build_parser() -> argparse.ArgumentParser:
     tss.add_argument("--epochs", type=_count, default=40, help="in the reference proportions: ½ joint, ¼ μ, ¼ σ")
     tss.add_argument("--threads", type=_count, default=2, help="torch CPU threads")
     tss.add_argument("--seed", type=_seed, default=0)
-    tss.add_argument("--val-fraction", type=float, default=0.1, help="share of the scenes held out for validation")
+    tss.add_argument("--val-fraction", type=_share, default=0.1, help="share of the scenes held out for validation")
     tss.add_argument(
         "--floor-share",
-        type=float,
+        type=_share,
         help="share of the maps censored at the scanner's -120 dB floor (default: the UNet's, 0.5; 0: none)",
     )
     tss.add_argument(
@@ -965,7 +990,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 # the flags that name registered parts, and the flags that name files or folders written
 _PART_FLAGS = ("reconstructor", "reconstructors", "planner", "planners")
 _OUTPUT_FOLDER_FLAGS = ("out_dir",)
-_OUTPUT_FILE_FLAGS = ("out", "json_out", "markdown_out", "summary_out", "trajectory_out", "png", "markdown")
+_OUTPUT_FILE_FLAGS = ("out", "json_out", "markdown_out", "summary_out", "trajectory_out", "video", "png", "markdown")
 
 
 def _flag(attr: str) -> str:
@@ -1017,6 +1042,24 @@ def _check_parts(args: argparse.Namespace) -> None:
                     f"{_flag(attr)} {spec!r}: its weights file {weights} does not exist; train it first "
                     "(`uram-sim train ...`, see the README) or name an existing one after '@'"
                 )
+            if weights is not None:
+                _check_loads(registry, spec, weights, _flag(attr))
+
+
+def _check_loads(registry: Any, spec: str, weights: Path, flag: str) -> None:
+    """The part loads from its weights file: a torn, empty or foreign file (another part's
+    weights) is named here, not in a traceback from inside torch or pickle."""
+    import pickle
+    import zipfile
+
+    try:
+        registry.make(spec)
+    except (pickle.UnpicklingError, EOFError, KeyError, ValueError, zipfile.BadZipFile) as err:
+        name = spec.partition("@")[0]
+        raise UsageError(
+            f"{flag} {spec!r}: {weights} is not a {name} {registry.kind}'s weights ({type(err).__name__}: {err}); "
+            f"give a file that training the {name} {registry.kind} wrote (`uram-sim train ...`, see the README)"
+        ) from None
 
 
 def _check_outputs(args: argparse.Namespace) -> None:
