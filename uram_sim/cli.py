@@ -669,7 +669,7 @@ def build_parser() -> argparse.ArgumentParser:
     tiling.add_argument("--stride-m", type=_positive, help="distance between tile origins [m] (default: tile)")
     tiling.add_argument(
         "--min-built-fraction",
-        type=float,
+        type=_share,
         default=0.05,
         help="drop tiles whose footprints cover less of the tile",
     )
@@ -684,7 +684,13 @@ def build_parser() -> argparse.ArgumentParser:
     show.add_argument("--png", required=True)
     show.set_defaults(func=cmd_show)
 
-    stats = city.add_parser("stats", parents=[tiling], help="tile statistics, side by side")
+    stats = city.add_parser(
+        "stats",
+        parents=[tiling],
+        help="tile statistics, side by side",
+        description="Tile statistics, side by side. The tiling flags cut the sources larger than a tile (OSM "
+        "files, sionna-rt scenes, large city files); procedural scenes and folders of tiles are tiles already.",
+    )
     stats.add_argument("sources", nargs="+", help=f"{SOURCE_HELP}, or a folder of tiles")
     stats.add_argument("--seeds", type=_count, default=10, help="seeds per procedural:<style> without a seed")
     stats.add_argument("--markdown", help="also write the table to this .md file")
