@@ -161,9 +161,8 @@ def test_markdown_table_has_the_papers_layout():
 def test_a_cells_sigma_reduction_is_not_led_by_an_episode_that_started_sure():
     def row(sigma0, sigma):
         keys = ("rmse", "crashed", "stuck", "distance_m", "steps", "wall_s")
-        return {"budget_km": 1.0, "planner": "ppo", "reconstructor": "gp_att", "sigma0": sigma0, "sigma": sigma} | {
-            k: 0.1 for k in keys
-        }
+        cell = {"budget_km": 1.0, "planner": "ppo", "reconstructor": "gp_att", "scene": "s000"}
+        return cell | {"sigma0": sigma0, "sigma": sigma} | {k: 0.1 for k in keys}
 
     # four episodes halve Σ; one starts from a tiny Σ₀ and ends ten times higher
     (cell,) = summarize([row(100.0, 50.0)] * 4 + [row(2.0, 20.0)])

@@ -722,15 +722,24 @@ def test_offline_benchmark_writes_its_tables(tmp_path, capsys):
         altitude_table([cell], [10.0])
     assert "Paired against" not in table  # one reconstructor: nothing to pair
 
+    from uram_sim.bench.paired import ci95, ci95_by_cluster
     from uram_sim.bench.recon_offline import paired_against
 
     # paired on the fields both were scored on; the other reconstructor is 0.01 worse on each
     setting = {"mask": "iid", "amount": 0.02, "geometry_visible": 1.0}
-    scored = [setting | {"map": m, "reconstructor": "a", "rmse": 0.05 + 0.01 * m} for m in range(4)]
-    scored += [setting | {"map": m, "reconstructor": "b", "rmse": 0.06 + 0.01 * m + 1e-4 * (-1) ** m} for m in range(3)]
+    scene = {m: f"s{m // 2}" for m in range(4)}  # two transmitters of each scene
+    scored = [setting | {"map": m, "scene": scene[m], "reconstructor": "a", "rmse": 0.05 + 0.01 * m} for m in range(4)]
+    scored += [
+        setting | {"map": m, "scene": scene[m], "reconstructor": "b", "rmse": 0.06 + 0.01 * m + 1e-4 * (-1) ** m}
+        for m in range(3)
+    ]
     (pair,) = paired_against(scored, "a")
     assert pair["reconstructor"] == "b" and pair["fields"] == 3 and pair["reference_better_share"] == 1.0
     assert pair["rmse_diff_mean"] == pytest.approx(0.01 + 1e-4 / 3) and pair["rmse_diff_ci95"] < 0.001
+    # over the scenes: the means 0.0100 and 0.0101 of two scenes, not three fields as if independent
+    assert pair["clusters"] == 2
+    assert pair["rmse_diff_ci95_by_cluster"] == pytest.approx(ci95(np.array([0.01, 0.0101])))
+    assert ci95_by_cluster(np.array([1.0, 2.0, 4.0]), ["x", "y", "z"]) == pytest.approx(ci95(np.array([1.0, 2.0, 4.0])))
     # each arm's mean over the shared fields only (field 3 of "a" is not in it)
     assert pair["reference_rmse_mean"] == pytest.approx(0.06) and pair["rmse_mean"] == pytest.approx(0.07 + 1e-4 / 3)
 
@@ -852,7 +861,7 @@ def test_an_interrupted_offline_benchmark_continues_with_the_rows_of_an_uninterr
     with pytest.raises(ValueError, match=rf"other settings \(fields: {retraced}\)"):
         run_offline_benchmark(cfg, quiet, store_dir=tmp_path)
     stamp_file.unlink()
-    with pytest.raises(ValueError, match="fields.stamp.json is missing"):
+    with pytest.raises(ValueError, match=r"fields\.stamp\.json is missing"):
         run_offline_benchmark(cfg, quiet, store_dir=tmp_path)
 
 

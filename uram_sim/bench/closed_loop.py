@@ -36,7 +36,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from uram_sim.bench.paired import ci95, paired_differences
+from uram_sim.bench.paired import ci95, ci95_by_cluster, paired_differences
 from uram_sim.envs.radio_mapping import RadioMappingConfig, RadioMappingEnv, scene_config
 from uram_sim.envs.rollout import run_episode
 from uram_sim.fileio import JsonLinesStore, atomic_write_bytes, atomic_write_csv, atomic_write_text, file_sha256
@@ -368,6 +368,8 @@ def summarize(rows: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
                 "rmse_avg": float(rmse.mean()),
                 "rmse_worst": float(rmse.max()),
                 "rmse_ci95": ci95(rmse),
+                "scenes": len({r["scene"] for r in rs}),
+                "rmse_ci95_by_scene": ci95_by_cluster(rmse, [r["scene"] for r in rs]),
                 "rmse_db_avg": float(rmse.mean() * CLIP_DB),
                 "rmse_db_best": float(rmse.min() * CLIP_DB),
                 "rmse_db_worst": float(rmse.max() * CLIP_DB),
@@ -420,6 +422,7 @@ def write_reports(out: Path, rows: list[dict[str, Any]], cfg: ClosedLoopConfig) 
         unit="episode",
         reference=cfg.planners[0],
         count_key="episodes",
+        cluster="scene",
     )
     flat = [{k: v for k, v in r.items() if not isinstance(v, (list, dict))} for r in rows]
     atomic_write_csv(out / "episodes.csv", flat)
@@ -441,14 +444,15 @@ def write_reports(out: Path, rows: list[dict[str, Any]], cfg: ClosedLoopConfig) 
         f"(× {CLIP_DB:g} for dB); best / **avg** / worst over the cell's episodes.\n",
         markdown_table(cells, planners, recons),
         "\n## Per cell\n",
-        "| budget km | planner | reconstructor | episodes | RMSE avg ± 95 % CI | RMSE dB avg | final Σ | "
-        "Σ reduction, median (mean) | episodes whose Σ rose | crashes | distance m (avg / max) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| budget km | planner | reconstructor | episodes | RMSE avg ± 95 % CI | 95 % CI over scenes | RMSE dB avg | "
+        "final Σ | Σ reduction, median (mean) | episodes whose Σ rose | crashes | distance m (avg / max) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for c in cells:
         text.append(
             f"| {c['budget_km']:g} | {c['planner']} | {c['reconstructor']} | {c['episodes']} | "
-            f"{c['rmse_avg']:.4f} ± {c['rmse_ci95']:.4f} | {c['rmse_db_avg']:.2f} | {c['sigma_final_avg']:.1f} | "
+            f"{c['rmse_avg']:.4f} ± {c['rmse_ci95']:.4f} | ± {c['rmse_ci95_by_scene']:.4f} ({c['scenes']}) | "
+            f"{c['rmse_db_avg']:.2f} | {c['sigma_final_avg']:.1f} | "
             f"{100 * c['sigma_reduction_median']:.1f} % ({100 * c['sigma_reduction_avg']:.1f} %) | "
             f"{c['sigma_rose']} | {c['crashes']} | "
             f"{c['distance_m_avg']:.0f} / {c['distance_m_max']:.0f} |"
@@ -457,13 +461,14 @@ def write_reports(out: Path, rows: list[dict[str, Any]], cfg: ClosedLoopConfig) 
         text += [
             f"\n## Paired against `{cfg.planners[0]}` (same episodes)\n",
             "| budget km | reconstructor | planner | episodes | RMSE(planner) − RMSE(ref), mean ± 95 % CI | "
-            "episodes where the reference is better |",
-            "|---|---|---|---|---|---|",
+            "95 % CI over scenes | episodes where the reference is better |",
+            "|---|---|---|---|---|---|---|",
         ]
         for p in paired:
             text.append(
                 f"| {p['budget_km']:g} | {p['reconstructor']} | {p['planner']} | {p['episodes']} | "
-                f"{p['rmse_diff_mean']:+.4f} ± {p['rmse_diff_ci95']:.4f} | {100 * p['reference_better_share']:.0f} % |"
+                f"{p['rmse_diff_mean']:+.4f} ± {p['rmse_diff_ci95']:.4f} | ± {p['rmse_diff_ci95_by_cluster']:.4f} "
+                f"({p['clusters']}) | {100 * p['reference_better_share']:.0f} % |"
             )
     atomic_write_text(out / "table.md", "\n".join(text) + "\n")
     _plot_budget(out / "rmse_vs_budget.png", cells, planners, recons)

@@ -427,7 +427,8 @@ def altitude_table(summary: Sequence[dict[str, Any]], layer_heights_m: Sequence[
 
 def paired_against(rows: Sequence[dict[str, Any]], reference: str) -> list[dict[str, Any]]:
     """Per setting and reconstructor ≠ ``reference``: RMSE(reconstructor) − RMSE(reference)
-    over the fields both were scored on (the same masks), mean and 95 % CI."""
+    over the fields both were scored on (the same masks), mean and 95 % CI over the fields and
+    over their scenes."""
     return paired_differences(
         rows,
         group=("mask", "amount", "geometry_visible"),
@@ -435,6 +436,7 @@ def paired_against(rows: Sequence[dict[str, Any]], reference: str) -> list[dict[
         unit="map",
         reference=reference,
         count_key="fields",
+        cluster="scene",
     )
 
 
@@ -447,11 +449,13 @@ def paired_table(paired: Sequence[dict[str, Any]]) -> str:
             "reconstructor",
             "fields",
             "RMSE − RMSE(reference), mean ± 95 % CI",
+            "95 % CI over scenes",
             "fields where the reference is better",
         ),
         (
             f"{_setting(p)} | {p['reconstructor']} | {p['fields']} | {p['rmse_diff_mean']:+.4f} ± "
-            f"{p['rmse_diff_ci95']:.4f} | {100 * p['reference_better_share']:.0f} %"
+            f"{p['rmse_diff_ci95']:.4f} | ± {p['rmse_diff_ci95_by_cluster']:.4f} ({p['clusters']}) | "
+            f"{100 * p['reference_better_share']:.0f} %"
             for p in paired
         ),
     )
