@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 
 from uram_sim.city.cityfile import save_city
-from uram_sim.city.cuboids import cuboid_city
+from uram_sim.city.cuboids import CuboidCity, cuboid_city
 from uram_sim.city.mesh import MESH_FORMATS, export_city_meshes
 from uram_sim.city.model import City, CityError
 from uram_sim.city.procedural import STYLE_NAMES, ProceduralCityConfig, generate_city
@@ -243,14 +243,15 @@ def cmd_fly(args: argparse.Namespace) -> None:
     below = [p for p in (start, *waypoints) if p[2] <= 0]
     if below:
         raise UsageError(f"{below[0]} is not above the ground: give each point a height z > 0 m")
-    box = cuboid_city(city).box_holding(start)  # the boxes the physics is compiled from
+    camera = DepthCameraConfig(backend=args.camera_backend, rate_hz=args.camera_rate_hz)
+    scene = compile_scene(city, config=SceneConfig(camera=camera))
+    # the boxes the physics was compiled from (a large city's cuboids take seconds to make again)
+    box = CuboidCity(scene.boxes, iou_by_building={}).box_holding(start)
     if box is not None:
         raise UsageError(
             f"the start {start} is inside building {box.building_id!r} (up to {box.z_max_m:g} m): "
             "start in free space, e.g. above its roof"
         )
-    camera = DepthCameraConfig(backend=args.camera_backend, rate_hz=args.camera_rate_hz)
-    scene = compile_scene(city, config=SceneConfig(camera=camera))
     with DroneSim(scene, TrackerConfig(max_speed_mps=args.speed_mps)) as sim:
         sim.reset(start)
         result = sim.fly_waypoints(waypoints)
@@ -307,7 +308,15 @@ def cmd_bench_sim(args: argparse.Namespace) -> None:
 def cmd_dataset_build(args: argparse.Namespace) -> None:
     from dataclasses import fields, replace
 
-    from uram_sim.radio.dataset import DATASETS_DIR, DatasetConfig, Quality, build_dataset, fixture_config
+    from uram_sim.radio.dataset import (
+        DATASETS_DIR,
+        DatasetConfig,
+        Quality,
+        build_dataset,
+        fixture_config,
+        load_manifest,
+        manifest_config,
+    )
 
     folder = Path(args.out_dir) if args.out_dir else None
     existing = (folder or DATASETS_DIR / args.name) / "manifest.json"
@@ -319,8 +328,6 @@ def cmd_dataset_build(args: argparse.Namespace) -> None:
             f"layout ({', '.join(DATASET_LAYOUTS)}). Check the name (built: {_built_datasets()}), "
             f"or plan a new dataset of that name with --layout uram-150 or --layout fixture"
         )
-    from uram_sim.radio.dataset import load_manifest, manifest_config
-
     cfg = replace(fixture_config() if layout == "fixture" else DatasetConfig(), name=args.name)
     if existing.is_file():
         # a dataset goes on as it was planned (its own ray budgets), not as a layout's defaults would
@@ -1048,7 +1055,7 @@ def _check_parts(args: argparse.Namespace) -> None:
                     f"{_flag(attr)} {spec!r}: its weights file {weights} does not exist; train it first "
                     "(`uram-sim train ...`, see the README) or name an existing one after '@'"
                 )
-            if weights is not None:
+            if "@" in spec:  # a file the user names; the shipped defaults are known to load
                 _check_loads(registry, spec, weights, _flag(attr))
 
 

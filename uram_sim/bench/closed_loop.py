@@ -356,6 +356,7 @@ def summarize(rows: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
     out = []
     for (budget, planner, recon), rs in sorted(cells.items(), key=lambda kv: (kv[0][0], kv[0][1], kv[0][2])):
         rmse = np.array([r["rmse"] for r in rs])
+        scenes = [r["scene"] for r in rs]
         # the mean of the ratios is led by episodes that start from a tiny Σ₀; the median is not
         sigma_reduction = np.array([1 - r["sigma"] / max(r["sigma0"], 1e-12) for r in rs])
         out.append(
@@ -368,8 +369,8 @@ def summarize(rows: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
                 "rmse_avg": float(rmse.mean()),
                 "rmse_worst": float(rmse.max()),
                 "rmse_ci95": ci95(rmse),
-                "scenes": len({r["scene"] for r in rs}),
-                "rmse_ci95_by_scene": ci95_by_cluster(rmse, [r["scene"] for r in rs]),
+                "scenes": len(set(scenes)),
+                "rmse_ci95_by_scene": ci95_by_cluster(rmse, scenes),
                 "rmse_db_avg": float(rmse.mean() * CLIP_DB),
                 "rmse_db_best": float(rmse.min() * CLIP_DB),
                 "rmse_db_worst": float(rmse.max() * CLIP_DB),
