@@ -850,6 +850,9 @@ def test_an_interrupted_offline_benchmark_continues_with_the_rows_of_an_uninterr
     # a field's rows do not depend on the others benchmarked beside it
     alone = run_offline_benchmark(replace(cfg, reconstructors=("test-global-noise",)), quiet)
     assert scores(alone) == [r for r in scores(whole) if '"reconstructor": "test-global-noise"' in r]
+    # nor on the other settings: a field's flights are the same without the i.i.d. masks drawn before them
+    flights_alone = run_offline_benchmark(replace(cfg, iid_fractions=()), quiet)
+    assert scores(flights_alone) == [r for r in scores(whole) if '"mask": "trajectory"' in r]
     with pytest.raises(ValueError, match=r"other settings \(config: iid_fractions\).*another --out-dir"):
         run_offline_benchmark(replace(cfg, iid_fractions=(0.1,)), quiet, store_dir=tmp_path)
     # a store made before a scene was traced further: its fields' places may hold other fields now

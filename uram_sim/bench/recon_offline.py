@@ -14,7 +14,8 @@ float32 matrix-product throughput read before each field
 (:func:`~uram_sim.bench.machine.gemm_gflops`), so that latencies measured on machines
 of different speed can be told apart.
 
-Each field draws from seeds of its own, and with an output folder its rows are stored as
+Each field draws each setting's masks and noise from a seed of its own (of the field and
+the setting's values, :func:`setting_rng`), and with an output folder its rows are stored as
 soon as it is done, so an interrupted run continues where it stopped
 (:func:`run_offline_benchmark`).
 """
@@ -157,7 +158,7 @@ def observe_field(
     rng: np.random.Generator,
 ) -> tuple[Observation, np.ndarray]:
     """The observation of field ``i`` under one setting ``(mask kind, amount, geometry share)``
-    and the radio mask it observes, drawn from ``rng`` (the benchmark's draws, in its order)."""
+    and the radio mask it observes, drawn from ``rng`` (the benchmark's: :func:`setting_rng`)."""
     kind, amount, geo_share = setting
     truth, valid, height = maps.target[i], maps.valid[i], maps.height[i]
     if kind == "iid":
@@ -218,9 +219,10 @@ def run_offline_benchmark(
 ) -> list[dict[str, Any]]:
     """One row per (field, setting, reconstructor).
 
-    Every field draws its masks and noise from a seed of its own, and every reconstructor's
-    call on it starts from one too (:func:`call_seed`), so a field's rows do not depend on
-    which fields or reconstructors ran before it. With ``store_dir``, each finished field's
+    Every field draws each setting's masks and noise from a seed of its own
+    (:func:`setting_rng`), and every reconstructor's call on it starts from one too
+    (:func:`call_seed`), so a field's rows do not depend on which fields, settings or
+    reconstructors the run holds beside it. With ``store_dir``, each finished field's
     rows are appended to ``store_dir/fields.jsonl`` at once, and a run that finds them there
     (made under the same settings, weights and code: ``fields.stamp.json``) continues after
     them with the rows an uninterrupted run gives (latencies aside).
@@ -250,12 +252,12 @@ def run_offline_benchmark(
             continue
         field_rows = []
         truth, valid = maps.target[i], maps.valid[i]
-        rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, i]))
         machine_gflops = gemm_gflops()
-        for k, (kind, amount, geo_share) in enumerate(_settings(cfg)):
-            obs, mask = observe_field(maps, grid, i, (kind, amount, geo_share), cfg, rng)
+        for setting in _settings(cfg):
+            kind, amount, geo_share = setting
+            obs, mask = observe_field(maps, grid, i, setting, cfg, setting_rng(cfg.seed, i, setting))
             for name, rec in recs.items():
-                seed_reconstructor(rec, call_seed(cfg.seed, i, k, name))
+                seed_reconstructor(rec, call_seed(cfg.seed, i, setting, name))
                 belief, first_s = timed_update(rec, obs)
                 seconds = [first_s]
                 if name in twins:
@@ -282,11 +284,25 @@ def run_offline_benchmark(
     return rows
 
 
-def call_seed(seed: int, field: int, setting: int, reconstructor: str) -> int:
+def setting_key(setting: tuple[str, float, float]) -> int:
+    """A setting ``(mask kind, amount, geometry share)`` as a number to seed from: of its
+    values, not of its place in the run's list, so a field observed under a setting gets the
+    same masks and noise whichever other settings the run holds (``--iid 0.02`` alone and the
+    whole protocol pair field by field)."""
+    kind, amount, geo_share = setting
+    return zlib.crc32(f"{kind}|{float(amount)!r}|{float(geo_share)!r}".encode())
+
+
+def setting_rng(seed: int, field: int, setting: tuple[str, float, float]) -> np.random.Generator:
+    """The generator of field ``field``'s masks and noise under ``setting``."""
+    return np.random.default_rng(np.random.SeedSequence([seed, field, setting_key(setting)]))
+
+
+def call_seed(seed: int, field: int, setting: tuple[str, float, float], reconstructor: str) -> int:
     """The seed a reconstructor's call starts from: of the benchmark's seed, the field's index,
-    the setting's index and the reconstructor's name (not its place in the list)."""
+    the setting (:func:`setting_key`) and the reconstructor's name (not its place in the list)."""
     key = zlib.crc32(reconstructor.encode())
-    return int(np.random.SeedSequence([seed, field, setting, key]).generate_state(1)[0])
+    return int(np.random.SeedSequence([seed, field, setting_key(setting), key]).generate_state(1)[0])
 
 
 def seed_reconstructor(reconstructor: Any, seed: int) -> None:
