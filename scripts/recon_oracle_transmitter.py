@@ -259,7 +259,7 @@ def evaluate(args: argparse.Namespace) -> None:
         truth, valid = maps.target[i], maps.valid[i]
         _, visible = oracle_prior(maps, i, prior_cfg)
         for setting in SETTINGS:
-            obs, mask = observe_field(maps, grid, i, setting, bench, rng)
+            obs, mask = observe_field(maps, grid, i, setting, bench, (rng, rng))  # the draws of its session (11)
             beliefs, tx_error_m = {}, {}
             for mode in args.positions.split(","):
                 t0 = time.perf_counter()

@@ -853,6 +853,13 @@ def test_an_interrupted_offline_benchmark_continues_with_the_rows_of_an_uninterr
     # nor on the other settings: a field's flights are the same without the i.i.d. masks drawn before them
     flights_alone = run_offline_benchmark(replace(cfg, iid_fractions=()), quiet)
     assert scores(flights_alone) == [r for r in scores(whole) if '"mask": "trajectory"' in r]
+    # and the geometry sweep observes the same radio samples under each share of the height map
+    from uram_sim.bench.recon_offline import observe_field
+
+    maps, grid = load_maps("fixture", splits=("rl", "eval"))
+    hidden, half, seen = (observe_field(maps, grid, 0, ("iid", 0.05, g), cfg)[0] for g in (0.0, 0.5, 1.0))
+    assert np.array_equal(hidden.radio, seen.radio) and np.array_equal(half.radio_count, seen.radio_count)
+    assert 0 < half.height_observed.mean() < 1 and seen.height_observed.all() and not hidden.height_observed.any()
     with pytest.raises(ValueError, match=r"other settings \(config: iid_fractions\).*another --out-dir"):
         run_offline_benchmark(replace(cfg, iid_fractions=(0.1,)), quiet, store_dir=tmp_path)
     # a store made before a scene was traced further: its fields' places may hold other fields now

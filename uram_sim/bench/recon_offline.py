@@ -15,7 +15,7 @@ float32 matrix-product throughput read before each field
 of different speed can be told apart.
 
 Each field draws each setting's masks and noise from a seed of its own (of the field and
-the setting's values, :func:`setting_rng`), and with an output folder its rows are stored as
+the setting's values, :func:`setting_rngs`), and with an output folder its rows are stored as
 soon as it is done, so an interrupted run continues where it stopped
 (:func:`run_offline_benchmark`).
 """
@@ -155,19 +155,21 @@ def observe_field(
     i: int,
     setting: tuple[str, float, float],
     cfg: OfflineBenchConfig,
-    rng: np.random.Generator,
+    rngs: tuple[np.random.Generator, np.random.Generator] | None = None,
 ) -> tuple[Observation, np.ndarray]:
     """The observation of field ``i`` under one setting ``(mask kind, amount, geometry share)``
-    and the radio mask it observes, drawn from ``rng`` (the benchmark's: :func:`setting_rng`)."""
+    and the radio mask it observes. ``rngs`` draw the radio mask and noise, then the geometry
+    mask (default: the benchmark's, :func:`setting_rngs`)."""
     kind, amount, geo_share = setting
+    radio_rng, geometry_rng = rngs if rngs is not None else setting_rngs(cfg.seed, i, setting)
     truth, valid, height = maps.target[i], maps.valid[i], maps.height[i]
     if kind == "iid":
-        mask = iid_radio_mask(valid, amount, rng)
+        mask = iid_radio_mask(valid, amount, radio_rng)
     else:
-        mask = trajectory_radio_mask(valid, grid, 1.0, rng, max_length_m=amount * 1000.0, height_m=height)
-    values = scanner_readings(truth, cfg.noise_db, rng, cfg.floor_gain_db)
+        mask = trajectory_radio_mask(valid, grid, 1.0, radio_rng, max_length_m=amount * 1000.0, height_m=height)
+    values = scanner_readings(truth, cfg.noise_db, radio_rng, cfg.floor_gain_db)
     if 0 < geo_share < 1:
-        geo = block_geometry_mask(grid.shape, 5, geo_share, rng)
+        geo = block_geometry_mask(grid.shape, 5, geo_share, geometry_rng)
     else:
         geo = np.full(grid.shape, geo_share >= 1)
     obs = Observation(
@@ -182,9 +184,9 @@ def observe_field(
 
 def warm_up(reconstructors: Iterable[Any], maps: MapSet, grid: Any, i: int, cfg: OfflineBenchConfig) -> None:
     """One untimed call of each reconstructor on field ``i``: a cold call (allocator, kernel
-    selection) took 30 ms against 18 ms warm for the Bayesian UNet. Its observation draws from
-    a generator of its own, so the benchmark's masks do not depend on it."""
-    obs, _ = observe_field(maps, grid, i, ("iid", 0.02, 1.0), cfg, np.random.default_rng(cfg.seed + 1))
+    selection) took 30 ms against 18 ms warm for the Bayesian UNet. Every scored observation
+    and call draws from a seed of its own, so the benchmark's rows do not depend on it."""
+    obs, _ = observe_field(maps, grid, i, ("iid", 0.02, 1.0), cfg)
     for rec in reconstructors:
         rec.reconstruct(obs)
 
@@ -220,7 +222,7 @@ def run_offline_benchmark(
     """One row per (field, setting, reconstructor).
 
     Every field draws each setting's masks and noise from a seed of its own
-    (:func:`setting_rng`), and every reconstructor's call on it starts from one too
+    (:func:`setting_rngs`), and every reconstructor's call on it starts from one too
     (:func:`call_seed`), so a field's rows do not depend on which fields, settings or
     reconstructors the run holds beside it. With ``store_dir``, each finished field's
     rows are appended to ``store_dir/fields.jsonl`` at once, and a run that finds them there
@@ -255,7 +257,7 @@ def run_offline_benchmark(
         machine_gflops = gemm_gflops()
         for setting in _settings(cfg):
             kind, amount, geo_share = setting
-            obs, mask = observe_field(maps, grid, i, setting, cfg, setting_rng(cfg.seed, i, setting))
+            obs, mask = observe_field(maps, grid, i, setting, cfg)
             for name, rec in recs.items():
                 seed_reconstructor(rec, call_seed(cfg.seed, i, setting, name))
                 belief, first_s = timed_update(rec, obs)
@@ -286,16 +288,24 @@ def run_offline_benchmark(
 
 def setting_key(setting: tuple[str, float, float]) -> int:
     """A setting ``(mask kind, amount, geometry share)`` as a number to seed from: of its
-    values, not of its place in the run's list, so a field observed under a setting gets the
-    same masks and noise whichever other settings the run holds (``--iid 0.02`` alone and the
-    whole protocol pair field by field)."""
+    values, not of its place in the run's list."""
     kind, amount, geo_share = setting
     return zlib.crc32(f"{kind}|{float(amount)!r}|{float(geo_share)!r}".encode())
 
 
-def setting_rng(seed: int, field: int, setting: tuple[str, float, float]) -> np.random.Generator:
-    """The generator of field ``field``'s masks and noise under ``setting``."""
-    return np.random.default_rng(np.random.SeedSequence([seed, field, setting_key(setting)]))
+def setting_rngs(seed: int, field: int, setting: tuple[str, float, float]) -> tuple[np.random.Generator, ...]:
+    """The generators of field ``field``'s draws under ``setting``: the radio mask and scanner
+    noise from one seeded by the mask kind and amount, the geometry mask from one seeded by the
+    share visible. Seeded by values, not by places in the run's list, a field gets the same draws
+    whichever other settings the run holds (``--iid 0.02`` alone pairs field by field with the
+    whole protocol), and the geometry sweep's settings observe the same radio samples, so what
+    the height map is worth is measured paired."""
+    kind, amount, geo_share = setting
+
+    def generator(key: str) -> np.random.Generator:
+        return np.random.default_rng(np.random.SeedSequence([seed, field, zlib.crc32(key.encode())]))
+
+    return generator(f"{kind}|{float(amount)!r}"), generator(f"geometry|{float(geo_share)!r}")
 
 
 def call_seed(seed: int, field: int, setting: tuple[str, float, float], reconstructor: str) -> int:
