@@ -310,6 +310,21 @@ def test_gp_belief_is_the_exact_posterior_of_its_fit(hyperprior, fixture_maps):
     assert np.allclose(belief.aleatoric_var, float(model.likelihood.noise.detach()))
 
 
+def test_gp_fits_many_samples_by_the_exact_likelihood():
+    """Past gpytorch's 800-point Cholesky limit the fit would use random probe vectors and move
+    with torch's seed; it stays exact, so two seeds fit the same hyperparameters."""
+    from uram_sim.recon.baselines import GPHyperprior, fit_gp, gp_hyperparameters
+
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(0, 500, (850, 3))
+    values = 0.5 + 0.1 * np.sin(pts[:, 0] / 60) + 0.02 * rng.standard_normal(850)
+    fits = []
+    for seed in (0, 1):
+        torch.manual_seed(seed)
+        fits.append(gp_hyperparameters(fit_gp(pts, values, GPHyperprior(), 3, 0.1)))
+    assert fits[0] == fits[1]
+
+
 def test_gp_hyperprior_keeps_a_flights_first_samples_from_making_it_sure(fixture_maps):
     """Three alike samples a cell apart: by likelihood alone the signal variance collapses and the
     GP is sure of the whole map; under the hyperprior it stays unsure away from them."""

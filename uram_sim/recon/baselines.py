@@ -177,7 +177,7 @@ class GPReconstructor:
 def fit_gp(pts_m: np.ndarray, values: np.ndarray, hyperprior: GPHyperprior | None, steps: int, learning_rate: float):
     """The exact GP of :class:`GPReconstructor` fitted to samples at ``pts_m`` [m] (a gpytorch
     ``ExactGP`` in float64, its likelihood at ``.likelihood``, inputs in units of
-    :data:`GP_INPUT_SCALE_M`)."""
+    :data:`GP_INPUT_SCALE_M`), by the exact marginal likelihood (Cholesky) at any sample count."""
     import gpytorch
     import torch
 
@@ -187,7 +187,10 @@ def fit_gp(pts_m: np.ndarray, values: np.ndarray, hyperprior: GPHyperprior | Non
     model.train()
     opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=learning_rate)
     mll = gpytorch.mlls.ExactMarginalLogLikelihood(model.likelihood, model)
-    with gpytorch.settings.cholesky_jitter(1e-6):
+    # past its max_cholesky_size (800 points) gpytorch estimates the likelihood by conjugate
+    # gradients and random probe vectors: a fit of a 4 km flight's ~1,000 cells then moved with
+    # torch's seed, and its RMSE was up to 0.016 (0.024 for `gp_ml`) worse than the exact fit's
+    with gpytorch.settings.cholesky_jitter(1e-6), gpytorch.settings.max_cholesky_size(len(x)):
         for _ in range(steps):
             opt.zero_grad()
             loss = -mll(model(x), y)
