@@ -705,6 +705,7 @@ def test_offline_benchmark_writes_its_tables(tmp_path, capsys):
         "rows.csv",
         "summary.csv",
         "paired.csv",
+        "geometry_paired.csv",  # the three shares of the height map, paired
         "summary.md",
         "rmse_vs_sampling.png",
         "rmse_per_altitude.png",
@@ -712,7 +713,8 @@ def test_offline_benchmark_writes_its_tables(tmp_path, capsys):
         "fields.stamp.json",
     }
     table = (tmp_path / "summary.md").read_text()
-    assert table.count("| idw |") == 2 * 21  # 3 geometry shares × (4 i.i.d. + 3 flight masks), overall and per altitude
+    # 3 geometry shares × (4 i.i.d. + 3 flight masks), overall and per altitude, then 2 shares × 7 masks paired
+    assert table.count("| idw |") == 2 * 21 + 2 * 7
     per_altitude = table[table.index("## RMSE per altitude") :].splitlines()
     assert per_altitude[2].endswith("| 10 m | 30 m |")  # the fixture's two layers, headed by their heights
     assert "machine GFLOP/s" in table.splitlines()[0]
@@ -736,6 +738,11 @@ def test_offline_benchmark_writes_its_tables(tmp_path, capsys):
     with pytest.raises(ValueError, match=r"1 layer heights \[10.0\] for 2 layers"):
         altitude_table([cell], [10.0])
     assert "Paired against" not in table  # one reconstructor: nothing to pair
+    with (tmp_path / "geometry_paired.csv").open() as f:
+        by_geometry = list(csv.DictReader(f))
+    # IDW does not see the buildings, and each share observes the same radio samples: no difference
+    assert len(by_geometry) == 2 * 7 and {float(r["rmse_diff_mean"]) for r in by_geometry} == {0.0}
+    assert "What the height map is worth: each share visible against 0 %" in table
 
     from uram_sim.bench.paired import ci95, ci95_by_cluster
     from uram_sim.bench.recon_offline import paired_against

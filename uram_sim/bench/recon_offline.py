@@ -466,6 +466,25 @@ def paired_against(rows: Sequence[dict[str, Any]], reference: str) -> list[dict[
     )
 
 
+def paired_by_geometry(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per reconstructor and radio mask: RMSE with each share of the height map visible −
+    RMSE with the least of it the run holds, over the same fields. A field observes the same
+    radio samples under every share (:func:`setting_rngs`), so this is what the height map is
+    worth to the reconstructor, paired; empty for a run of one share."""
+    shares = {r["geometry_visible"] for r in rows}
+    if len(shares) < 2:
+        return []
+    return paired_differences(
+        rows,
+        group=("reconstructor", "mask", "amount"),
+        arm="geometry_visible",
+        unit="map",
+        reference=min(shares),
+        count_key="fields",
+        cluster="scene",
+    )
+
+
 def paired_table(paired: Sequence[dict[str, Any]]) -> str:
     return _markdown(
         (
@@ -490,16 +509,20 @@ def paired_table(paired: Sequence[dict[str, Any]]) -> str:
 def write_outputs(
     rows: Sequence[dict[str, Any]], out_dir: str | Path, layer_heights_m: Sequence[float] | None = None
 ) -> list[Path]:
-    """``rows.csv``, ``summary.csv``, ``paired.csv``, ``summary.md`` (the means, the RMSE per
-    altitude, then every reconstructor paired against the first one benchmarked),
+    """``rows.csv``, ``summary.csv``, ``paired.csv``, ``geometry_paired.csv`` (with several
+    shares of the height map: :func:`paired_by_geometry`), ``summary.md`` (the means, the RMSE
+    per altitude, every reconstructor paired against the first one benchmarked, then each
+    share of the height map paired against the least),
     ``rmse_vs_sampling.png`` and ``rmse_per_altitude.png`` (atomically). ``layer_heights_m``
     [m] heads the altitude columns (``None``: the layers' indices)."""
     out = Path(out_dir)
     summary = summarize(rows)
     reference = rows[0]["reconstructor"] if rows else ""
     paired = paired_against(rows, reference)
+    by_geometry = paired_by_geometry(rows)
     paths = []
-    for name, data in (("rows.csv", rows), ("summary.csv", summary), ("paired.csv", paired)):
+    tables = [("rows.csv", rows), ("summary.csv", summary), ("paired.csv", paired)]
+    for name, data in tables + ([("geometry_paired.csv", by_geometry)] if by_geometry else []):
         atomic_write_csv(out / name, data)
         paths.append(out / name)
     text = markdown_table(summary) + "\n"
@@ -507,6 +530,12 @@ def write_outputs(
         text += "\n## RMSE per altitude (normalised)\n\n" + altitude_table(summary, layer_heights_m) + "\n"
     if paired:
         text += f"\n## Paired against `{reference}` (same fields and masks)\n\n" + paired_table(paired) + "\n"
+    if by_geometry:
+        least = f"{100 * by_geometry[0]['reference']:.0f} %"
+        text += (
+            f"\n## What the height map is worth: each share visible against {least} "
+            "(same fields and radio samples)\n\n" + paired_table(by_geometry) + "\n"
+        )
     atomic_write_text(out / "summary.md", text)
     paths.append(out / "summary.md")
     for name, figure in (
