@@ -189,7 +189,7 @@ def fit_gp(pts_m: np.ndarray, values: np.ndarray, hyperprior: GPHyperprior | Non
     mll = gpytorch.mlls.ExactMarginalLogLikelihood(model.likelihood, model)
     # past its max_cholesky_size (800 points) gpytorch estimates the likelihood by conjugate
     # gradients and random probe vectors: a fit of a 4 km flight's ~1,000 cells then moved with
-    # torch's seed, and its RMSE was up to 0.016 (0.024 for `gp_ml`) worse than the exact fit's
+    # torch's seed, and its RMSE was up to 0.018 (0.023 for `gp_ml`) worse than the exact fit's
     with gpytorch.settings.cholesky_jitter(1e-6), gpytorch.settings.max_cholesky_size(len(x)):
         for _ in range(steps):
             opt.zero_grad()
