@@ -120,6 +120,11 @@ def test_train_policy_writes_the_agent_and_resumes(tmp_path):
 
     flown = run_episode(RadioMappingEnv(env), make_planner("ppo", path=out / "model.zip"), seed=3)
     assert flown.planner == "ppo" and 0 < flown.distance_m <= 100.0 + 1e-6
+    # a copy cut short (the shipped file, a download that stopped) names itself and the fix
+    model = (out / "model.zip").read_bytes()
+    (tmp_path / "torn.zip").write_bytes(model[: len(model) // 2])
+    with pytest.raises(ValueError, match=r"torn.zip cannot be read as a trained policy .*uram-sim train policy"):
+        make_planner("ppo", path=tmp_path / "torn.zip")
     rows_before = len((out / "eval.csv").read_text().splitlines())
     train_policy(replace_steps(cfg, 32))
     assert len((out / "eval.csv").read_text().splitlines()) > rows_before
@@ -131,6 +136,11 @@ def test_train_policy_writes_the_agent_and_resumes(tmp_path):
 
     train_policy(replace(cfg, total_steps=48, learning_rate=1e-5, env=replace(env, budget_km=0.12)))
     assert PPO.load(out / "checkpoint.zip", device="cpu").learning_rate == 1e-5
+    checkpoint = (out / "checkpoint.zip").read_bytes()
+    (out / "checkpoint.zip").write_bytes(checkpoint[: len(checkpoint) // 2])
+    with pytest.raises(ValueError, match=r"checkpoint.zip cannot be read as a training checkpoint .*--restart"):
+        train_policy(replace(cfg, total_steps=64))
+    (out / "checkpoint.zip").write_bytes(checkpoint)
     doc = json.loads((out / "train_config.json").read_text())
     assert doc["learning_rate"] == 1e-5 and doc["env"]["budget_km"] == 0.12
     assert [(e["learning_rate"], e["env"]["budget_km"]) for e in doc["earlier"]] == [(3e-4, 0.1)]

@@ -586,10 +586,31 @@ def test_an_interrupted_training_resumes_to_the_uninterrupted_weights(tmp_path, 
     with pytest.raises(ValueError, match=r"batch_size: 4 then, 2 now.*--restart"):
         train_bayes_unet(replace(cfg, out_dir=str(tmp_path / "resumed"), batch_size=2), progress=False)
     train_bayes_unet(replace(cfg, out_dir=str(tmp_path / "resumed")), progress=False)
+    checkpoint = (tmp_path / "resumed" / "checkpoint.pt").read_bytes()
+    (tmp_path / "torn" / "checkpoint.pt").parent.mkdir()
+    (tmp_path / "torn" / "checkpoint.pt").write_bytes(checkpoint[: len(checkpoint) // 2])
+    with pytest.raises(ValueError, match=r"checkpoint.pt cannot be read as a training checkpoint .*--restart"):
+        train_bayes_unet(replace(cfg, out_dir=str(tmp_path / "torn")), progress=False)
     through = torch.load(tmp_path / "through" / "model.pt", weights_only=False)["state_dict"]
     resumed = torch.load(tmp_path / "resumed" / "model.pt", weights_only=False)["state_dict"]
     assert through.keys() == resumed.keys()
     assert all(torch.equal(through[k], resumed[k]) for k in through)
+
+
+@pytest.mark.parametrize("name", ["bayes_unet", "spectrum_surveying", "gp_dkl", "gp_att"])
+@pytest.mark.parametrize("cut", ["half", "empty", "text"])
+def test_weights_cut_short_or_of_another_kind_name_the_file_and_the_training_command(name, cut, tmp_path):
+    from uram_sim.recon.registry import reconstructor_weights_file
+
+    shipped = reconstructor_weights_file(name).read_bytes()
+    broken = {
+        "half": shipped[: len(shipped) // 2],
+        "empty": b"",
+        "text": b"version https://git-lfs.github.com/spec/v1\n",
+    }
+    (tmp_path / "model.pt").write_bytes(broken[cut])
+    with pytest.raises(ValueError, match=r"model.pt cannot be read as a .*; (pre)?train .*`uram-sim train "):
+        make_reconstructor(f"{name}@{tmp_path / 'model.pt'}")
 
 
 def test_training_writes_the_agent_and_resumes(tmp_path):

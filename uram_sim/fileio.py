@@ -1,4 +1,5 @@
-"""Crash-safe file writing shared by every module that saves results.
+"""Crash-safe file writing shared by every module that saves results, and the reading
+of what they saved.
 
 A file is written to a temporary sibling, flushed to disk and renamed over the
 target, so a crash mid-write leaves either the old file or the new one, never half.
@@ -12,10 +13,14 @@ import functools
 import hashlib
 import json
 import os
+import pickle
 import tempfile
-from collections.abc import Iterator, Mapping, Sequence
+import zipfile
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, Any, TypeVar
+
+T = TypeVar("T")
 
 
 @contextlib.contextmanager
@@ -60,6 +65,43 @@ def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+# what reading a file that is cut short or of another kind raises (torch's zip reader: RuntimeError
+# or OSError EINVAL, by where the cut falls)
+_UNREADABLE = (EOFError, pickle.UnpicklingError, zipfile.BadZipFile, RuntimeError, OSError)
+
+
+def load_saved(path: str | os.PathLike[str], load: Callable[[Path], T], *, what: str, fix: str) -> T:
+    """``load(path)`` for a file a uram-sim command saves (trained weights, a checkpoint), with
+    an error that names the file and ``fix`` (the command that makes it again) where it is
+    missing or cannot be read.
+
+    uram-sim writes such files atomically, so an unreadable one was cut short or replaced from
+    outside: a copy or download stopped part way, a Git LFS pointer, another kind of file.
+    Errors of other kinds pass through unchanged.
+
+    Args:
+        path: The file.
+        load: Reads it (``torch.load``, ``PPO.load``, ...).
+        what: What the file holds, after "no" (``"trained Bayesian UNet"``).
+        fix: How to make it again (``"train one with `uram-sim train recon`"``).
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"{p}: no {what}; {fix}")
+    try:
+        return load(p)
+    except Exception as err:
+        # stable-baselines3 re-raises a broken zip as a ValueError; its cause tells
+        cause = err if isinstance(err, _UNREADABLE) else err.__cause__
+        if not isinstance(cause, _UNREADABLE) or isinstance(cause, PermissionError):
+            raise
+        reason = str(err).splitlines()[0] if str(err) else "empty file"
+        raise ValueError(
+            f"{p} cannot be read as a {what} ({type(err).__name__}: {reason}): it was cut short or is "
+            f"another kind of file; {fix}"
+        ) from err
 
 
 def _umask() -> int:

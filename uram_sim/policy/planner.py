@@ -10,6 +10,7 @@ from typing import Any
 
 import numpy as np
 
+from uram_sim.fileio import load_saved
 from uram_sim.planning.planners import PlannerInput, register_planner, valid_choices
 
 DEFAULT_POLICY = Path(__file__).resolve().parents[2] / "agents" / "ppo_transformer" / "model.zip"
@@ -24,13 +25,12 @@ def load_policy(path: str | Path) -> Any:
     # network's forward pass must stale the closed-loop rows it flew)
     from uram_sim.policy.sb3_policy import CandidatePolicy
 
-    p = Path(path)
-    if not p.is_file():
-        raise FileNotFoundError(
-            f"{p}: no trained policy; train one with `uram-sim train policy` "
-            "(it writes agents/ppo_transformer/model.zip)"
-        )
-    return PPO.load(p, device="cpu", custom_objects={"policy_class": CandidatePolicy})
+    return load_saved(
+        path,
+        lambda p: PPO.load(p, device="cpu", custom_objects={"policy_class": CandidatePolicy}),
+        what="trained policy",
+        fix="train one with `uram-sim train policy` (it writes agents/ppo_transformer/model.zip)",
+    )
 
 
 @register_planner("ppo", weights_arg="path")

@@ -24,7 +24,7 @@ import numpy as np
 
 from uram_sim.envs.radio_mapping import RadioMappingConfig, RadioMappingEnv
 from uram_sim.envs.rollout import run_episode
-from uram_sim.fileio import atomic_write_bytes, atomic_write_text
+from uram_sim.fileio import atomic_write_bytes, atomic_write_text, load_saved
 from uram_sim.policy.network import PolicyNetConfig
 from uram_sim.policy.planner import PolicyPlanner, load_policy
 from uram_sim.settings import changed_settings
@@ -177,7 +177,12 @@ def train_policy(cfg: PPOConfig, resume: bool = True) -> dict[str, Any]:
         # without the overrides PPO.load brings back the saved hyperparameters, and a resumed
         # run with another learning rate or rollout length would ignore them
         settings = {k: v for k, v in ppo_kwargs.items() if k not in ("seed", "device", "verbose", "policy_kwargs")}
-        model = PPO.load(ckpt, env=venv, device="cpu", custom_objects=settings)
+        model = load_saved(
+            ckpt,
+            lambda path: PPO.load(path, env=venv, device="cpu", custom_objects=settings),
+            what="training checkpoint",
+            fix="start the training afresh (--restart) or use another --out-dir",
+        )
         if model.policy.net_config != cfg.net:
             venv.close()
             raise ValueError(

@@ -10,6 +10,7 @@ import torch
 from uram_sim.memory import retain_freed_heap
 from uram_sim.recon.belief import Belief, Observation
 from uram_sim.recon.registry import register_reconstructor
+from uram_sim.recon.storage import load_torch
 from uram_sim.recon.unet import PASS_SCHEDULES, BayesianUNet, UNetConfig, native_bf16
 
 PRECISIONS = ("auto", "fp32", "bf16")
@@ -18,13 +19,11 @@ DEFAULT_MODEL = Path(__file__).resolve().parents[2] / "agents" / "bayes_unet" / 
 
 def load_model(path: str | Path) -> tuple[BayesianUNet, dict]:
     """The network and its saved record (η, S, statistics) from a ``model.pt``."""
-    p = Path(path)
-    if not p.is_file():
-        raise FileNotFoundError(
-            f"{p}: no trained Bayesian UNet; train one with `uram-sim train recon` "
-            f"(it writes agents/bayes_unet/model.pt)"
-        )
-    record = torch.load(p, weights_only=False, map_location="cpu")
+    record = load_torch(
+        path,
+        what="trained Bayesian UNet",
+        fix="train one with `uram-sim train recon` (it writes agents/bayes_unet/model.pt)",
+    )
     model = BayesianUNet(UNetConfig.from_doc(record["unet"]))
     model.load_state_dict(record["state_dict"])
     model.to(memory_format=torch.channels_last)

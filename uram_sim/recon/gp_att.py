@@ -42,7 +42,7 @@ from torch import nn
 from uram_sim.recon.belief import Belief, Observation
 from uram_sim.recon.masks import log_uniform
 from uram_sim.recon.registry import register_reconstructor
-from uram_sim.recon.storage import save_torch
+from uram_sim.recon.storage import load_torch, save_torch
 
 DEFAULT_MODEL = Path(__file__).resolve().parents[2] / "agents" / "gp_att" / "model.pt"
 LOGVAR_RANGE = (-12.0, 0.0)  # values live in [0, 1]: a variance above 1 says nothing more
@@ -343,10 +343,7 @@ class GPATTReconstructor:
     name = "gp_att"
 
     def __init__(self, model_path: str | Path = DEFAULT_MODEL, samples: int = 10, seed: int = 0) -> None:
-        p = Path(model_path)
-        if not p.is_file():
-            raise FileNotFoundError(f"{p}: no trained GP-ATT; train it with `uram-sim train gp-att`")
-        record = torch.load(p, weights_only=False, map_location="cpu")
+        record = load_torch(model_path, what="trained GP-ATT", fix="train it with `uram-sim train gp-att`")
         doc = {k: tuple(v) if isinstance(v, list) else v for k, v in record["config"].items()}
         doc.setdefault("objective", "elbo")  # weights saved before it was recorded were trained so
         self.model = AttentiveNP(ATTConfig(**doc)).eval()
@@ -354,7 +351,7 @@ class GPATTReconstructor:
             self.model.load_state_dict(record["state_dict"])
         except RuntimeError as error:
             raise ValueError(
-                f"{p}: weights of an earlier GP-ATT network do not fit this one; "
+                f"{model_path}: weights of an earlier GP-ATT network do not fit this one; "
                 "train it again with `uram-sim train gp-att`"
             ) from error
         self.samples, self.seed = samples, seed

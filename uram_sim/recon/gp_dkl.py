@@ -29,7 +29,7 @@ from uram_sim.recon.baselines import prior_belief
 from uram_sim.recon.belief import HEIGHT_SCALE_M, Belief, Observation
 from uram_sim.recon.exact_gp import condition
 from uram_sim.recon.registry import register_reconstructor
-from uram_sim.recon.storage import save_torch
+from uram_sim.recon.storage import load_torch, save_torch
 
 DEFAULT_MODEL = Path(__file__).resolve().parents[2] / "agents" / "gp_dkl" / "model.pt"
 
@@ -221,17 +221,14 @@ class GPDKLReconstructor:
         fit_steps: int = 0,
         learning_rate: float = 0.05,
     ) -> None:
-        p = Path(model_path)
-        if not p.is_file():
-            raise FileNotFoundError(f"{p}: no pretrained GP-DKL; pretrain it with `uram-sim train gp-dkl`")
-        record = torch.load(p, weights_only=False, map_location="cpu")
+        record = load_torch(model_path, what="pretrained GP-DKL", fix="pretrain it with `uram-sim train gp-dkl`")
         self.model = GPDKL(DKLConfig(**record["config"]))
         self.model.load_state_dict(record["state_dict"])
         self.model.mean_prior = record.get("mean_prior")
         self.model.eval()
         if fit_steps <= 0 and self.model.mean_prior is None:
             raise ValueError(
-                f"{p}: pretrained before GP-DKL kept the training maps' mean level; pretrain it again "
+                f"{model_path}: pretrained before GP-DKL kept the training maps' mean level; pretrain it again "
                 "with `uram-sim train gp-dkl`, or pass fit_steps > 0 to refit each episode as before"
             )
         self.max_points = max_points

@@ -28,7 +28,7 @@ from torch import nn
 from uram_sim.recon.belief import HEIGHT_SCALE_M, Belief, Observation
 from uram_sim.recon.masks import log_uniform
 from uram_sim.recon.registry import register_reconstructor
-from uram_sim.recon.storage import load_training_checkpoint, save_torch, training_checkpoint
+from uram_sim.recon.storage import load_torch, load_training_checkpoint, save_torch, training_checkpoint
 
 DEFAULT_MODEL = Path(__file__).resolve().parents[2] / "agents" / "spectrum_surveying" / "model.pt"
 SAMPLINGS = ("curriculum", "per_batch")
@@ -338,12 +338,11 @@ class SpectrumSurveyingReconstructor:
     name = "spectrum_surveying"
 
     def __init__(self, model_path: str | Path = DEFAULT_MODEL) -> None:
-        p = Path(model_path)
-        if not p.is_file():
-            raise FileNotFoundError(
-                f"{p}: no trained Spectrum Surveying model; train it with `uram-sim train spectrum-surveying`"
-            )
-        record = torch.load(p, weights_only=False, map_location="cpu")
+        record = load_torch(
+            model_path,
+            what="trained Spectrum Surveying model",
+            fix="train it with `uram-sim train spectrum-surveying`",
+        )
         c = record["config"]
         self.net = SpectrumSurveyingNet(SSConfig(**{**c, "stages": tuple(tuple(s) for s in c["stages"])}))
         self.net.load_state_dict(record["state_dict"])

@@ -9,7 +9,7 @@ from typing import Any
 
 import torch
 
-from uram_sim.fileio import atomic_write_bytes
+from uram_sim.fileio import atomic_write_bytes, load_saved
 from uram_sim.settings import changed_settings
 
 
@@ -18,6 +18,12 @@ def save_torch(record: Any, path: str | os.PathLike[str]) -> None:
     buffer = io.BytesIO()
     torch.save(record, buffer)
     atomic_write_bytes(path, buffer.getvalue())
+
+
+def load_torch(path: str | os.PathLike[str], *, what: str, fix: str) -> Any:
+    """What :func:`save_torch` wrote to ``path``, on the CPU; an error naming the file and
+    ``fix`` where it is missing or unreadable (:func:`uram_sim.fileio.load_saved`)."""
+    return load_saved(path, lambda p: torch.load(p, weights_only=False, map_location="cpu"), what=what, fix=fix)
 
 
 def training_checkpoint(settings: dict[str, Any], **state: Any) -> dict[str, Any]:
@@ -31,7 +37,9 @@ def load_training_checkpoint(path: str | os.PathLike[str], settings: dict[str, A
     """The checkpoint :func:`training_checkpoint` wrote to ``path``, with torch's random state
     restored, so a resumed run draws what an uninterrupted one would. Raises if it was written
     with other ``settings``: resuming under them would mix two runs in one set of weights."""
-    ckpt = torch.load(path, weights_only=False, map_location="cpu")
+    ckpt = load_torch(
+        path, what="training checkpoint", fix="start the training afresh (--restart) or use another --out-dir"
+    )
     stored = ckpt.get("settings")
     if stored is None:
         warnings.warn(f"{path} predates the settings record; resuming it unchecked", stacklevel=2)
