@@ -98,12 +98,12 @@ def test_a_weights_file_that_does_not_load_is_named_before_any_work(tmp_path, ca
     (tmp_path / "empty.pt").touch()
     (tmp_path / "junk.zip").write_text("not a policy")
     for part, message in (
-        (f"--reconstructor=bayes_unet@{tmp_path / 'empty.pt'}", "(EOFError"),
+        (f"--reconstructor=bayes_unet@{tmp_path / 'empty.pt'}", "cannot be read as a trained Bayesian UNet (EOFError"),
         (
             f"--reconstructor=bayes_unet@{SPECTRUM_SURVEYING_MODEL}",
             "is not a bayes_unet reconstructor's weights (KeyError",
         ),
-        (f"--planner=ppo@{tmp_path / 'junk.zip'}", "is not a ppo planner's weights"),
+        (f"--planner=ppo@{tmp_path / 'junk.zip'}", "junk.zip cannot be read as a trained policy"),
     ):
         assert main(["render", part, "--out-dir", str(tmp_path / "out")]) == 2
         assert message in capsys.readouterr().err

@@ -1065,8 +1065,12 @@ def _check_loads(registry: Any, spec: str, weights: Path, flag: str) -> None:
     import pickle
     import zipfile
 
+    from uram_sim.fileio import UnreadableFileError
+
     try:
         registry.make(spec)
+    except UnreadableFileError as err:  # its message names the file and the fix already
+        raise UsageError(f"{flag} {spec!r}: {err}") from None
     except (pickle.UnpicklingError, EOFError, KeyError, ValueError, zipfile.BadZipFile) as err:
         name = spec.partition("@")[0]
         raise UsageError(

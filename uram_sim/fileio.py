@@ -67,6 +67,11 @@ def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
         raise
 
 
+class UnreadableFileError(ValueError):
+    """A saved file (weights, a checkpoint) that exists but cannot be read; the message names
+    the file and how to make it again."""
+
+
 # what reading a file that is cut short or of another kind raises (torch's zip reader: RuntimeError
 # or OSError EINVAL, by where the cut falls)
 _UNREADABLE = (EOFError, pickle.UnpicklingError, zipfile.BadZipFile, RuntimeError, OSError)
@@ -86,6 +91,10 @@ def load_saved(path: str | os.PathLike[str], load: Callable[[Path], T], *, what:
         load: Reads it (``torch.load``, ``PPO.load``, ...).
         what: What the file holds, after "no" (``"trained Bayesian UNet"``).
         fix: How to make it again (``"train one with `uram-sim train recon`"``).
+
+    Raises:
+        FileNotFoundError: no file at ``path``.
+        UnreadableFileError: ``load`` failed as it does on a file cut short or of another kind.
     """
     p = Path(path)
     if not p.is_file():
@@ -97,8 +106,9 @@ def load_saved(path: str | os.PathLike[str], load: Callable[[Path], T], *, what:
         cause = err if isinstance(err, _UNREADABLE) else err.__cause__
         if not isinstance(cause, _UNREADABLE) or isinstance(cause, PermissionError):
             raise
-        reason = str(err).splitlines()[0] if str(err) else "empty file"
-        raise ValueError(
+        # the first sentence: torch's zip reader goes on for three more about checkpoints
+        reason = str(err).split(". ")[0].splitlines()[0] if str(err) else "empty file"
+        raise UnreadableFileError(
             f"{p} cannot be read as a {what} ({type(err).__name__}: {reason}): it was cut short or is "
             f"another kind of file; {fix}"
         ) from err
