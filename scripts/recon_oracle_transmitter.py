@@ -50,7 +50,7 @@ from uram_sim.recon.bayes_unet import load_model
 from uram_sim.recon.belief import Observation
 from uram_sim.recon.free_space import FreeSpaceConfig, free_space_maps, locate_transmitter
 from uram_sim.recon.registry import make_reconstructor
-from uram_sim.recon.storage import save_torch
+from uram_sim.recon.storage import load_torch, save_torch
 from uram_sim.recon.train import (
     MapSet,
     TrainConfig,
@@ -209,7 +209,10 @@ def locator_errors(model: Locator, maps: MapSet, cfg: TrainConfig, grid: Any) ->
 
 
 def load_locator(path: str) -> Locator:
-    record = torch.load(path, weights_only=False)
+    """The transmitter locator ``locate`` wrote to ``path``."""
+    record = load_torch(
+        path, what="trained transmitter locator", fix=f"train one with `{Path(__file__).name} locator --out {path}`"
+    )
     model = Locator(record["layers"])
     model.load_state_dict(record["state_dict"])
     return model.eval()
