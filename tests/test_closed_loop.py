@@ -7,6 +7,7 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
+import imageio.v2 as imageio
 import numpy as np
 import pytest
 from conftest import load_script
@@ -23,6 +24,7 @@ from uram_sim.envs.rollout import run_episode
 from uram_sim.fileio import JsonLinesStore
 from uram_sim.planning.planners import available_planners, make_planner
 from uram_sim.sim.scene import SceneConfig
+from uram_sim.viz.episode import EpisodeVideoConfig, panel_states
 
 
 def _env(**kw):
@@ -52,6 +54,14 @@ def test_run_episode_records_every_step_within_the_budget():
     assert np.all(np.diff(result.distance_per_step_m) > 0)
     assert result.start_mean is not None and result.history[-1].mean.shape == env.truth.shape
     assert "history" not in result.row() and json.dumps(result.row())
+    # the video's panels: each step beside the belief it was chosen from, then the final belief
+    states = panel_states(result)
+    assert len(states) == result.steps + 1 and states[0].mean is result.start_mean
+    assert all(s.mean is h.mean for s, h in zip(states[1:], result.history, strict=True))
+    assert f"step 1: RMSE {result.rmse_per_step[0]:.4f}, budget left 150 m" in states[0].title
+    end = states[-1]
+    assert end.candidates_xy is None and end.flown_steps == result.steps
+    assert f"end after {result.steps} steps: RMSE {result.rmse:.4f}" in end.title and "budget left 0 m" in end.title
     with pytest.raises(ValueError, match="no episode 'nope'"):
         env.reset(seed=0, options={"episode": "nope"})
     env.close()
@@ -180,7 +190,14 @@ def test_the_demo_writes_a_video_a_verified_recording_and_a_summary(tmp_path):
     assert summary["distance_m"] <= 100.0 + 1e-6 and summary["rmse"] > 0 and summary["planner"] == "greedy"
     assert (tmp_path / "episode.mp4").stat().st_size > 10_000
     assert (tmp_path / "belief.png").read_bytes()[:4] == b"\x89PNG"
-    assert (tmp_path / "episode.png").read_bytes()[:4] == b"\x89PNG"
+    poster = imageio.imread(tmp_path / "episode.png")
+    # the video ends holding the episode's end for two seconds, and the poster is that frame
+    with imageio.get_reader(tmp_path / "episode.mp4") as video:
+        frames = [frame.astype(float) for frame in video]
+    end = round(EpisodeVideoConfig().end_hold_s * EpisodeVideoConfig().fps)
+    assert len(frames) > end and frames[-1].shape == poster.shape
+    assert all(np.abs(f - frames[-1]).mean() < 0.5 for f in frames[-end:])
+    assert np.abs(frames[-1] - poster).mean() < 2.0 < np.abs(frames[-end - 1] - poster).max()
     rerun = Path(sys.executable).parent / "rerun"
     check = subprocess.run([str(rerun), "rrd", "verify", str(tmp_path / "episode.rrd")], capture_output=True, text=True)
     assert check.returncode == 0, check.stderr

@@ -4,7 +4,8 @@ uncertainty per layer, with the flown path, the step's candidates and the chosen
 The episode is flown first (keeping its history); the video replays the recorded
 trajectory afterwards, so the decision loop never pays for RGB rendering. The map panels
 are drawn once per decision step with matplotlib; only the drone's marker moves between
-them.
+them. The video ends on the episode's end, held: the final belief, its RMSE and the whole
+flown path.
 """
 
 from __future__ import annotations
@@ -39,12 +40,68 @@ class EpisodeVideoConfig:
         speedup: Simulated seconds per video second.
         chase_px: ``(height, width)`` of the chase view [pixels].
         panel_px: Height of the map panels [pixels] (their width follows the layer count).
+        end_hold_s: Video seconds that hold the episode's end: the final belief, its RMSE and
+            the whole flown path (the poster is this frame).
     """
 
     fps: int = 10
     speedup: float = 8.0
     chase_px: tuple[int, int] = (480, 480)
     panel_px: int = 480
+    end_hold_s: float = 2.0
+
+
+@dataclass(frozen=True)
+class PanelState:
+    """What the map panels show for one stretch of the video.
+
+    Attributes:
+        title: The panels' heading.
+        mean: Belief mean shown (layers, H, W); ``uncertainty`` its U.
+        candidates_xy: The step's valid candidates [m] (m, 2), or ``None`` at the end.
+        chosen_xy: The chosen waypoint [m] (2,), or ``None`` at the end.
+        flown_steps: How many steps' paths are drawn (the steps before this one).
+    """
+
+    title: str
+    mean: np.ndarray
+    uncertainty: np.ndarray
+    candidates_xy: np.ndarray | None
+    chosen_xy: np.ndarray | None
+    flown_steps: int
+
+
+def panel_states(result: EpisodeResult) -> list[PanelState]:
+    """One state per decision step, with the belief and budget the step was chosen from, then
+    one for the episode's end: the final belief, whose RMSE is the episode's."""
+    states = []
+    mean, unc = result.start_mean, result.start_uncertainty
+    rmse, budget_left_m = result.rmse_per_step[0], result.budget_km * 1000.0
+    for k, step in enumerate(result.history):
+        states.append(
+            PanelState(
+                f"{result.planner} / {result.reconstructor}, step {step.step}: RMSE {rmse:.4f}, "
+                f"budget left {budget_left_m:.0f} m",
+                mean,
+                unc,
+                step.candidates_m[step.valid, :2],
+                step.candidates_m[step.chosen, :2],
+                k,
+            )
+        )
+        mean, unc, rmse, budget_left_m = step.mean, step.uncertainty, step.rmse, step.budget_left_m
+    states.append(
+        PanelState(
+            f"{result.planner} / {result.reconstructor}, end after {result.steps} steps: RMSE {result.rmse:.4f}, "
+            f"{result.distance_m:.0f} m flown, budget left {budget_left_m:.0f} m",
+            mean,
+            unc,
+            None,
+            None,
+            len(result.history),
+        )
+    )
+    return states
 
 
 def _panels(
@@ -128,6 +185,43 @@ def _compose(chase: np.ndarray, panel: np.ndarray) -> np.ndarray:
     return frame
 
 
+def _state_panels(
+    state: PanelState, result: EpisodeResult, truth: np.ndarray, grid: GridSpec, cfg: EpisodeVideoConfig, u_max: float
+) -> tuple[np.ndarray, list]:
+    flown = Trajectory.concatenate([h.trajectory for h in result.history[: state.flown_steps]])
+    return _panels(
+        truth,
+        state.mean,
+        state.uncertainty,
+        grid,
+        flown.pos_m[:, :2] if len(flown) else np.zeros((0, 2)),
+        state.candidates_xy,
+        state.chosen_xy,
+        state.title,
+        cfg.panel_px,
+        u_max,
+    )
+
+
+def _chase_view(
+    renderer: mujoco.Renderer,
+    data: mujoco.MjData,
+    flown: Trajectory,
+    pos_m: np.ndarray,
+    quat_wxyz: np.ndarray,
+    t_s: float,
+) -> None:
+    """Pose the drone and set the chase camera's scene, with the last 15 s of the flown path
+    (older lines clutter the view); the caller adds its own lines and renders."""
+    data.qpos[0:3] = pos_m
+    data.qpos[3:7] = quat_wxyz
+    mujoco.mj_forward(renderer.model, data)
+    renderer.update_scene(data, camera=CHASE_CAMERA)
+    i0 = int(np.searchsorted(flown.t_s, t_s - 15.0))
+    j = int(np.searchsorted(flown.t_s, t_s, side="right"))
+    add_path(renderer.scene, flown.pos_m[i0:j:5], (0.1, 0.9, 1.0, 1.0), 2.0)
+
+
 def write_episode_video(
     scene: SimScene,
     result: EpisodeResult,
@@ -146,7 +240,8 @@ def write_episode_video(
         grid: The field's grid.
         path: Output ``.mp4``.
         config: Frame rate, speed-up and sizes.
-        poster_path: Also write the last frame here as a PNG (a picture of the episode).
+        poster_path: Also write the last frame, the episode's end, here as a PNG (a picture of
+            the episode).
 
     Raises:
         ValueError: the episode has no history (fly it with ``keep_history=True``).
@@ -154,12 +249,10 @@ def write_episode_video(
     cfg = config or EpisodeVideoConfig()
     if not result.history or result.start_mean is None or result.start_uncertainty is None:
         raise ValueError("the episode has no history to render; run it with run_episode(..., keep_history=True)")
-    start_mean, start_uncertainty = result.start_mean, result.start_uncertainty
-    u_max = uncertainty_scale(start_uncertainty)
-    model = scene.model
-    data = mujoco.MjData(model)
+    u_max = uncertainty_scale(result.start_uncertainty)
+    data = mujoco.MjData(scene.model)
     ch, cw = cfg.chase_px
-    renderer = mujoco.Renderer(model, ch, cw)
+    renderer = mujoco.Renderer(scene.model, ch, cw)
     flown = Trajectory.concatenate([h.trajectory for h in result.history])
     out = Path(path)
     last_frame = np.zeros((16, 16, 3), np.uint8)
@@ -169,30 +262,9 @@ def write_episode_video(
                 tmp, fps=cfg.fps, codec="libx264", pixelformat="yuv420p", macro_block_size=16, ffmpeg_log_level="error"
             )
             try:
-                mean, unc = start_mean, start_uncertainty
-                for k, step in enumerate(result.history):
-                    before = result.history[k - 1] if k else None
-                    if before is not None:
-                        mean, unc = before.mean, before.uncertainty
-                    upto = Trajectory.concatenate([h.trajectory for h in result.history[:k]])
-                    title = (
-                        f"{result.planner} / {result.reconstructor}, step {step.step}: RMSE "
-                        f"{(before.rmse if before else result.rmse_per_step[0]):.4f}, "
-                        f"budget left {(before.budget_left_m if before else result.budget_km * 1000):.0f} m"
-                    )
-                    valid = step.valid
-                    panel, maps = _panels(
-                        truth,
-                        mean,
-                        unc,
-                        grid,
-                        upto.pos_m[:, :2] if len(upto) else np.zeros((0, 2)),
-                        step.candidates_m[valid, :2],
-                        step.candidates_m[step.chosen, :2],
-                        title,
-                        cfg.panel_px,
-                        u_max,
-                    )
+                states = panel_states(result)
+                for step, state in zip(result.history, states, strict=False):
+                    panel, maps = _state_panels(state, result, truth, grid, cfg, u_max)
                     traj = step.trajectory
                     if len(traj) == 0:
                         continue
@@ -200,14 +272,7 @@ def write_episode_video(
                     times = np.arange(traj.t_s[0], traj.t_s[-1] + 1e-9, dt)
                     for t in times if len(times) else traj.t_s[:1]:
                         i = int(np.clip(np.searchsorted(traj.t_s, t), 0, len(traj) - 1))
-                        data.qpos[0:3] = traj.pos_m[i]
-                        data.qpos[3:7] = traj.quat_wxyz[i]
-                        mujoco.mj_forward(model, data)
-                        renderer.update_scene(data, camera=CHASE_CAMERA)
-                        # the last 15 s of the flown path (older lines clutter the chase view)
-                        i0 = int(np.searchsorted(flown.t_s, t - 15.0))
-                        j = int(np.searchsorted(flown.t_s, t, side="right"))
-                        add_path(renderer.scene, flown.pos_m[i0:j:5], (0.1, 0.9, 1.0, 1.0), 2.0)
+                        _chase_view(renderer, data, flown, traj.pos_m[i], traj.quat_wxyz[i], t)
                         add_path(
                             renderer.scene,
                             np.array([traj.pos_m[i], step.candidates_m[step.chosen]]),
@@ -218,6 +283,15 @@ def write_episode_video(
                         frame_panel = panel.copy()
                         _dot(frame_panel, maps, grid, traj.pos_m[i, :2], (255, 40, 40))
                         last_frame = _compose(chase, frame_panel)
+                        writer.append_data(last_frame)
+                if len(flown):
+                    # the end, held: the final belief beside the drone where it stopped
+                    panel, maps = _state_panels(states[-1], result, truth, grid, cfg, u_max)
+                    _chase_view(renderer, data, flown, flown.pos_m[-1], flown.quat_wxyz[-1], flown.t_s[-1])
+                    frame_panel = panel.copy()
+                    _dot(frame_panel, maps, grid, flown.pos_m[-1, :2], (255, 40, 40))
+                    last_frame = _compose(renderer.render().copy(), frame_panel)
+                    for _ in range(round(cfg.end_hold_s * cfg.fps)):
                         writer.append_data(last_frame)
             finally:
                 writer.close()
