@@ -62,9 +62,15 @@ def test_run_episode_records_every_step_within_the_budget():
     end = states[-1]
     assert end.candidates_xy is None and end.flown_steps == result.steps
     assert f"end after {result.steps} steps: RMSE {result.rmse:.4f}" in end.title and "budget left 0 m" in end.title
-    with pytest.raises(ValueError, match="no episode 'nope'"):
+    with pytest.raises(
+        ValueError, match=r"no episode 'nope' among the 2 closed-loop episodes of split 'eval' \(e000 to e001\)"
+    ):
         env.reset(seed=0, options={"episode": "nope"})
     env.close()
+    rl = RadioMappingEnv(_env(split="rl"))
+    with pytest.raises(ValueError, match=r"split 'rl' has no fixed closed-loop episodes.*leave the episode out"):
+        rl.reset(seed=0, options={"episode": "e000"})
+    rl.close()
 
 
 def test_closed_loop_writes_the_reports_and_resumes(tmp_path, monkeypatch):

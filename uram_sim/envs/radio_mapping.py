@@ -222,7 +222,12 @@ class RadioMappingEnv(gym.Env):
             if ep is None:
                 raise ValueError(
                     f"no episode {episode_id!r} among the {len(self.episodes)} closed-loop episodes of split "
-                    f"{self.config.split!r}; the manifest lists them under 'episodes'"
+                    f"{self.config.split!r} ({self.episodes[0]['id']} to {self.episodes[-1]['id']}); the manifest "
+                    "lists them under 'episodes'"
+                    if self.episodes
+                    else f"no episode {episode_id!r}: split {self.config.split!r} has no fixed closed-loop episodes "
+                    "(the manifest's 'episodes' are on the eval split); leave the episode out to draw one from "
+                    "the split's scenes, seeded by the reset's seed (the CLI's --seed)"
                 )
             scene_id, tx, start = ep["scene"], ep["tx"], np.array(ep["start_m"], float)
         else:
