@@ -969,8 +969,16 @@ def build_parser() -> argparse.ArgumentParser:
     bcl.add_argument("--reconstructors", default="bayes_unet,spectrum_surveying,gp_dkl")
     bcl.add_argument("--planners", default="ppo,cmaes,mcts,random,greedy", help="the first is the paired reference")
     bcl.add_argument("--budgets-km", type=_numbers, default=(1.0, 2.0, 4.0), help="travel budgets [km]")
-    bcl.add_argument("--scenes", type=_count, help="use the first N evaluation scenes (default: all)")
-    bcl.add_argument("--tx-per-scene", type=_count, help="episodes per scene (default: all)")
+    bcl.add_argument(
+        "--scenes",
+        type=_count,
+        help="use the first N evaluation scenes, or all where the dataset has fewer (default: all)",
+    )
+    bcl.add_argument(
+        "--tx-per-scene",
+        type=_count,
+        help="the first K episodes of each scene, or all it has where fewer (default: all; uram-150 has 5)",
+    )
     bcl.add_argument("--flight-mode", choices=("mujoco", "kinematic"), default="mujoco")
     bcl.add_argument("--workers", type=_count, default=2)
     bcl.add_argument("--executor", choices=("local", "ray"), default="local")
