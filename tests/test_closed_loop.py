@@ -61,7 +61,8 @@ def test_run_episode_records_every_step_within_the_budget():
     assert f"step 1: RMSE {result.rmse_per_step[0]:.4f}, budget left 150 m" in states[0].title
     end = states[-1]
     assert end.candidates_xy is None and end.flown_steps == result.steps
-    assert f"end after {result.steps} steps: RMSE {result.rmse:.4f}" in end.title and "budget left 0 m" in end.title
+    assert end.title.endswith(f"end after {result.steps} steps: RMSE {result.rmse:.4f}, 150 m flown, budget left 0 m")
+    assert panel_states(replace(result, crashed=True))[-1].title.endswith("budget left 0 m, crashed")
     with pytest.raises(
         ValueError, match=r"no episode 'nope' among the 2 closed-loop episodes of split 'eval' \(e000 to e001\)"
     ):

@@ -93,7 +93,8 @@ def panel_states(result: EpisodeResult) -> list[PanelState]:
     states.append(
         PanelState(
             f"{result.planner} / {result.reconstructor}, end after {result.steps} steps: RMSE {result.rmse:.4f}, "
-            f"{result.distance_m:.0f} m flown, budget left {budget_left_m:.0f} m",
+            f"{result.distance_m:.0f} m flown, budget left {budget_left_m:.0f} m"
+            + (", crashed" if result.crashed else ", stuck" if result.stuck else ""),
             mean,
             unc,
             None,
