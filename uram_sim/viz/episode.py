@@ -186,16 +186,25 @@ def _compose(chase: np.ndarray, panel: np.ndarray) -> np.ndarray:
     return frame
 
 
+def _flown_points(result: EpisodeResult, flown: Trajectory) -> list[int]:
+    """How many points of ``flown`` (the whole path) the first k steps flew, for k = 0 … steps."""
+    counts, end = [0], 0
+    for step in result.history:
+        if len(step.trajectory):
+            end = int(np.searchsorted(flown.t_s, step.trajectory.t_s[-1], side="right"))
+        counts.append(end)
+    return counts
+
+
 def _state_panels(
-    state: PanelState, result: EpisodeResult, truth: np.ndarray, grid: GridSpec, cfg: EpisodeVideoConfig, u_max: float
+    state: PanelState, path_xy: np.ndarray, truth: np.ndarray, grid: GridSpec, cfg: EpisodeVideoConfig, u_max: float
 ) -> tuple[np.ndarray, list]:
-    flown = Trajectory.concatenate([h.trajectory for h in result.history[: state.flown_steps]])
     return _panels(
         truth,
         state.mean,
         state.uncertainty,
         grid,
-        flown.pos_m[:, :2] if len(flown) else np.zeros((0, 2)),
+        path_xy,
         state.candidates_xy,
         state.chosen_xy,
         state.title,
@@ -264,12 +273,14 @@ def write_episode_video(
             )
             try:
                 states = panel_states(result)
+                flown_points = _flown_points(result, flown)
+                dt = cfg.speedup / cfg.fps
                 for step, state in zip(result.history, states, strict=False):
-                    panel, maps = _state_panels(state, result, truth, grid, cfg, u_max)
                     traj = step.trajectory
                     if len(traj) == 0:
                         continue
-                    dt = cfg.speedup / cfg.fps
+                    path_xy = flown.pos_m[: flown_points[state.flown_steps], :2]
+                    panel, maps = _state_panels(state, path_xy, truth, grid, cfg, u_max)
                     times = np.arange(traj.t_s[0], traj.t_s[-1] + 1e-9, dt)
                     for t in times if len(times) else traj.t_s[:1]:
                         i = int(np.clip(np.searchsorted(traj.t_s, t), 0, len(traj) - 1))
@@ -287,7 +298,7 @@ def write_episode_video(
                         writer.append_data(last_frame)
                 if len(flown):
                     # the end, held: the final belief beside the drone where it stopped
-                    panel, maps = _state_panels(states[-1], result, truth, grid, cfg, u_max)
+                    panel, maps = _state_panels(states[-1], flown.pos_m[:, :2], truth, grid, cfg, u_max)
                     _chase_view(renderer, data, flown, flown.pos_m[-1], flown.quat_wxyz[-1], flown.t_s[-1])
                     frame_panel = panel.copy()
                     _dot(frame_panel, maps, grid, flown.pos_m[-1, :2], (255, 40, 40))
