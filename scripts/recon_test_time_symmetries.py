@@ -18,14 +18,7 @@ import argparse
 import numpy as np
 import torch
 
-from uram_sim.bench.recon_offline import (
-    OfflineBenchConfig,
-    markdown_table,
-    run_offline_benchmark,
-    summarize,
-    write_outputs,
-)
-from uram_sim.radio.dataset import dataset_dir, load_manifest
+from uram_sim.bench.recon_offline import OfflineBenchConfig, run_and_report
 from uram_sim.recon.bayes_unet import BayesUNetReconstructor
 from uram_sim.recon.belief import Belief, Observation
 from uram_sim.recon.registry import register_reconstructor
@@ -89,11 +82,7 @@ def main() -> None:
         trajectory_km=(1.0,),
         geometry_visible=(1.0,),
     )
-    rows = run_offline_benchmark(cfg)
-    print(markdown_table(summarize(rows)))
-    heights = load_manifest(dataset_dir(args.dataset))["grid"]["layer_heights_m"]
-    for path in write_outputs(rows, args.out_dir, heights):
-        print(f"wrote {path}")
+    run_and_report(cfg, args.out_dir)
 
 
 if __name__ == "__main__":

@@ -465,15 +465,7 @@ def cmd_train_recon(args: argparse.Namespace) -> None:
 
 
 def cmd_bench_recon(args: argparse.Namespace) -> None:
-    from uram_sim.bench.recon_offline import (
-        OfflineBenchConfig,
-        markdown_table,
-        run_offline_benchmark,
-        summarize,
-        write_outputs,
-    )
-    from uram_sim.radio.dataset import dataset_dir, load_manifest
-    from uram_sim.radio.field import grid_from_doc
+    from uram_sim.bench.recon_offline import OfflineBenchConfig, run_and_report
 
     settings = _given(iid_fractions=args.iid, trajectory_km=args.flight_km, geometry_visible=args.geometry)
     cfg = OfflineBenchConfig(
@@ -485,11 +477,7 @@ def cmd_bench_recon(args: argparse.Namespace) -> None:
         latency_repeats=args.latency_repeats,
         **settings,
     )
-    rows = run_offline_benchmark(cfg, store_dir=args.out_dir)
-    print(markdown_table(summarize(rows)))
-    heights = grid_from_doc(load_manifest(dataset_dir(args.dataset))["grid"]).layer_heights_m
-    for path in write_outputs(rows, args.out_dir, heights):
-        print(f"wrote {path}")
+    run_and_report(cfg, args.out_dir, store_dir=args.out_dir)
 
 
 def cmd_train_gp_dkl(args: argparse.Namespace) -> None:

@@ -607,3 +607,20 @@ def _altitude_figure(summary: Sequence[dict[str, Any]], layer_heights_m: Sequenc
     axes[0][0].set_ylabel(f"RMSE (normalised), {100 * geometry:.0f} % geometry")
     axes[0][-1].legend(fontsize=8)
     return _png(fig)
+
+
+def run_and_report(
+    cfg: OfflineBenchConfig,
+    out_dir: str | Path,
+    store_dir: str | Path | None = None,
+    progress: Callable[[str], None] = print,
+) -> list[dict[str, Any]]:
+    """:func:`run_offline_benchmark`, then its table printed and :func:`write_outputs` to
+    ``out_dir`` with the dataset's altitudes (what ``uram-sim bench recon`` and the experiment
+    scripts run); the rows."""
+    rows = run_offline_benchmark(cfg, progress=progress, store_dir=store_dir)
+    progress(markdown_table(summarize(rows)))
+    heights = load_manifest(dataset_dir(cfg.dataset))["grid"]["layer_heights_m"]
+    for path in write_outputs(rows, out_dir, heights):
+        progress(f"wrote {path}")
+    return rows
