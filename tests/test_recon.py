@@ -918,6 +918,38 @@ def test_an_interrupted_offline_benchmark_continues_with_the_rows_of_an_uninterr
         run_offline_benchmark(cfg, quiet, store_dir=tmp_path)
 
 
+@pytest.fixture(scope="module")
+def layer_features_script():
+    return load_script("gp_dkl_layer_features")  # once: it registers a reconstructor
+
+
+@pytest.mark.parametrize("mode", ["layers", "gain"])
+def test_gp_dkl_layer_features_script_pretrains_a_kernel_that_reads_each_cells_layer(
+    mode, tmp_path, fixture_maps, layer_features_script
+):
+    from uram_sim.recon import gp_dkl
+
+    path = layer_features_script.pretrain("fixture", mode, 5, tmp_path / "model.pt")
+    rec = make_reconstructor(f"gp_dkl_layers@{path}")
+    kernel = rec.model.kernel
+    # two cells at the same place on the two layers: each is compared on its own layer's φ
+    f = kernel.features
+    phi = torch.rand(2, f * 2 if mode == "layers" else f)
+    z = torch.tensor(GRID.layer_heights_m) / 50.0
+    x = torch.cat([phi, torch.full((2, 2), 0.3), z[:, None]], dim=1)
+    own = kernel._own_layer(x)
+    if mode == "layers":
+        assert torch.equal(own[0, :f], phi[0, :f]) and torch.equal(own[1, :f], phi[1, f:])
+    else:
+        assert torch.allclose(own[:, :f], phi * kernel.gain.detach()[:, None])
+    plain = gp_dkl.DeepKernel(f)
+    plain.load_state_dict(kernel.state_dict(), strict=False)
+    assert torch.allclose(kernel(x, x).detach(), plain(own, own).detach())
+    target, valid = fixture_maps.target[0], fixture_maps.valid[0]
+    belief = rec.reconstruct(_observation(target, valid, 0.05))
+    assert belief.mean.shape == target.shape and np.isfinite(belief.mean).all()
+
+
 def test_gp_dkl_pretrains_and_conditions_on_samples(tmp_path, fixture_maps):
     from uram_sim.recon.gp_dkl import DKLConfig, pretrain_gp_dkl, save_gp_dkl
 

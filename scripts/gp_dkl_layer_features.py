@@ -1,0 +1,149 @@
+"""Session 32's experiment: GP-DKL with deep features that depend on the altitude layer.
+
+The shipped kernel's features φ come from the 2-D height map, so they weigh the same at 10 m,
+where the buildings shape the field, and at 40 m, where it is close to free space. Two
+variants make them depend on the layer, each pretrained by the shipped objective (the GP
+marginal likelihood of random cells of the training maps):
+
+- ``layers``: the feature CNN emits F features per layer, and a cell takes its layer's;
+- ``gain``: the shipped features times a gain per layer, fine-tuned from the shipped weights.
+
+The kernel reads a cell's layer from its height input, so the shipped reconstructor
+conditions on the samples unchanged. The offline benchmark scores the variant beside the
+shipped GP-DKL on the same masks (``paired.csv``: the shipped one minus the variant). The
+numbers are in ``agents/gp_dkl/card.md``; neither variant was adopted.
+
+    .venv/bin/python scripts/gp_dkl_layer_features.py --mode layers --max-maps 60 --out-dir runs/dkl-layers
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from uram_sim.bench.recon_offline import OfflineBenchConfig, run_and_report
+from uram_sim.recon import gp_dkl
+from uram_sim.recon.registry import register_reconstructor
+from uram_sim.recon.storage import load_torch, save_torch
+from uram_sim.recon.train import load_maps
+
+MODES = ("layers", "gain")
+
+
+class LayerKernel(gp_dkl.DeepKernel):
+    """The deep kernel on ``[φ of the cell's layer, x, y, z]``, from inputs ``[φ of every layer
+    (or one φ), x, y, z]`` (:func:`uram_sim.recon.gp_dkl._inputs`' layout)."""
+
+    def __init__(self, features: int, layer_heights_m: list[float], mode: str) -> None:
+        super().__init__(features)
+        self.features, self.mode = features, mode
+        self.register_buffer("z_of_layer", torch.tensor(layer_heights_m) / 50.0)  # _inputs' z unit
+        self.gain = nn.Parameter(torch.ones(len(layer_heights_m)))
+
+    def _own_layer(self, x: torch.Tensor) -> torch.Tensor:
+        layer = (x[:, -1:] - self.z_of_layer.to(x.dtype)).abs().argmin(1)
+        if self.mode == "gain":
+            phi = x[:, : self.features] * self.gain.to(x.dtype)[layer, None]
+        else:
+            per_layer = x[:, :-3].reshape(len(x), len(self.z_of_layer), self.features)
+            phi = per_layer[torch.arange(len(x)), layer]
+        return torch.cat([phi, x[:, -3:]], dim=1)
+
+    def forward(self, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+        return super().forward(self._own_layer(a), self._own_layer(b))
+
+
+def layered_model(mode: str, layer_heights_m: list[float]) -> gp_dkl.GPDKL:
+    """The shipped GP-DKL's architecture with :class:`LayerKernel` (and, for ``layers``, a CNN
+    with a feature set per layer); ``gain`` starts from the shipped weights."""
+    cfg = gp_dkl.DKLConfig()
+    model = gp_dkl.GPDKL(cfg)
+    if mode == "layers":
+        model.cnn = gp_dkl.FeatureCNN(cfg.features * len(layer_heights_m), cfg.width)
+    else:
+        shipped = load_torch(
+            gp_dkl.DEFAULT_MODEL, what="pretrained GP-DKL", fix="pretrain it with `uram-sim train gp-dkl`"
+        )
+        model.load_state_dict(shipped["state_dict"])
+    kernel = LayerKernel(cfg.features, layer_heights_m, mode)
+    kernel.load_state_dict(model.kernel.state_dict(), strict=False)
+    model.kernel = kernel
+    return model
+
+
+def pretrain(dataset: str, mode: str, steps: int, out: Path) -> Path:
+    """Pretrain a variant as ``uram-sim train gp-dkl`` does, and save it beside its mode."""
+    maps, grid = load_maps(dataset)
+    cfg = gp_dkl.DKLConfig()
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    model = layered_model(mode, list(grid.layer_heights_m))
+    heights = torch.tensor(grid.layer_heights_m, dtype=torch.float32)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.learning_rate)
+    for step in range(steps):
+        i = int(rng.integers(len(maps.target)))
+        geo = rng.random(grid.shape) < rng.uniform(0, 1)
+        phi = model.features(np.where(geo, maps.height[i], 0.0), geo)
+        layer, row, col = np.nonzero(maps.valid[i])
+        pick = rng.choice(len(layer), size=min(cfg.cells_per_map, len(layer)), replace=False)
+        cells = (torch.from_numpy(a[pick]) for a in (layer, row, col))
+        x = gp_dkl._inputs(phi, *cells, heights, grid.cell_m, grid.shape)
+        y = torch.from_numpy(maps.target[i][layer[pick], row[pick], col[pick]]).float()
+        loss = -gp_dkl.gp_log_marginal(model.kernel, x, y) / len(y)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        if step % 100 == 0:
+            print(f"{mode} pretraining step {step}: -log p / n = {loss.item():.4f}")
+    levels = np.array([t[v].mean() for t, v in zip(maps.target, maps.valid, strict=True)])
+    record = {"state_dict": model.state_dict(), "mode": mode, "layer_heights_m": list(grid.layer_heights_m)}
+    save_torch(record | {"mean_prior": (float(levels.mean()), float(levels.var()))}, out)
+    if mode == "gain":
+        print("gains per layer:", np.round(model.kernel.gain.detach().numpy(), 3))
+    return out
+
+
+@register_reconstructor("gp_dkl_layers", weights_arg="model_path")
+class LayerFeaturesReconstructor(gp_dkl.GPDKLReconstructor):
+    """The shipped reconstructor, conditioning under a variant's kernel."""
+
+    name = "gp_dkl_layers"
+
+    def __init__(self, model_path: str | Path) -> None:
+        super().__init__()  # the shipped settings; the model and kernel are replaced below
+        record = load_torch(model_path, what="layer-feature GP-DKL", fix="pretrain it with this script")
+        self.model = layered_model(record["mode"], record["layer_heights_m"])
+        self.model.load_state_dict(record["state_dict"])
+        self.model.mean_prior = record["mean_prior"]
+        self.model.eval()
+        self._kernel = copy.deepcopy(self.model.kernel).double()
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--dataset", default="uram-150")
+    parser.add_argument("--mode", choices=MODES, required=True)
+    parser.add_argument("--steps", type=int, default=gp_dkl.DKLConfig().steps, help="pretraining steps")
+    parser.add_argument("--max-maps", type=int, default=60, help="test fields, spread over the scenes")
+    parser.add_argument("--out-dir", required=True)
+    args = parser.parse_args()
+    out = Path(args.out_dir)
+    weights = pretrain(args.dataset, args.mode, args.steps, out / f"model-{args.mode}.pt")
+    cfg = OfflineBenchConfig(
+        dataset=args.dataset,
+        reconstructors=(f"gp_dkl_layers@{weights}", "gp_dkl"),
+        max_maps=args.max_maps,
+        iid_fractions=(0.02,),
+        trajectory_km=(1.0,),
+        geometry_visible=(1.0,),
+    )
+    run_and_report(cfg, out)
+
+
+if __name__ == "__main__":
+    main()
