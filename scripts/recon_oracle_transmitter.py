@@ -256,7 +256,7 @@ def evaluate(args: argparse.Namespace) -> None:
     others = {name: make_reconstructor(name) for name in args.compare.split(",") if name}
     rows: list[dict[str, Any]] = []
     picked = benchmark_fields(len(maps.target), bench.max_maps)
-    warm_up(others.values(), maps, grid, picked[0], bench)  # as the benchmark does: the same dropout draws
+    warm_up(others, maps, grid, picked[0], bench)  # as the benchmark does: the same dropout draws
     rng = np.random.default_rng(bench.seed)
     for done, i in enumerate(picked, start=1):
         truth, valid = maps.target[i], maps.valid[i]

@@ -54,6 +54,8 @@ def test_import_osm_writes_city_tiles_and_summary(tmp_path, helsinki_pbf, capsys
         (["dataset", "info", "uram-15"], "`uram-sim dataset build --name uram-15 --layout uram-150`"),
         (["dataset", "verify", "data/empty"], "`uram-sim dataset build --out-dir data/empty`"),
         (["bench", "recon", "--dataset", "nosuch", "--out-dir", "b"], "--dataset 'nosuch': no dataset at"),
+        # the shipped UNet is trained on uram-150's 4 layers; the fixture has 2
+        (["render", "--dataset", "fixture", "--out-dir", "o"], "'bayes_unet' on dataset 'fixture', whose grid is 2"),
     ],
 )
 def test_bad_input_is_a_clear_error_and_exit_2(tmp_path, monkeypatch, capsys, argv, message):

@@ -157,6 +157,15 @@ def test_closed_loop_rejects_bad_settings(tmp_path):
     for name in ("scenes", "tx_per_scene"):
         with pytest.raises(ValueError, match=f"{name} is 0; give at least 1, or leave it out for all"):
             _bench(tmp_path, **{name: 0})
+    # the shipped UNet reads uram-150's 4 layers as channels: refused before an episode is flown
+    with pytest.raises(
+        ValueError,
+        match=r"reconstructor 'bayes_unet' on dataset 'fixture', whose grid is 2 altitude layers \(10, 30 m\) "
+        r"of 25 × 25 cells failed \(RuntimeError: .*train them on this dataset.*bayes_unet@<weights file>",
+    ):
+        run_closed_loop(_bench(tmp_path, reconstructors=("bayes_unet",)), progress=False)
+    episodes = tmp_path / "bench" / "episodes.jsonl"
+    assert not episodes.exists() or not episodes.read_text()
     with pytest.raises(ValueError, match="damaged"):
         store = tmp_path / "s.jsonl"
         store.write_text('{"a": 1}\nnot json\n{"b": 2}\n')

@@ -918,6 +918,21 @@ def test_an_interrupted_offline_benchmark_continues_with_the_rows_of_an_uninterr
         run_offline_benchmark(cfg, quiet, store_dir=tmp_path)
 
 
+def test_offline_benchmark_refuses_weights_trained_for_another_grid(tmp_path):
+    from uram_sim.bench.recon_offline import OfflineBenchConfig, run_offline_benchmark
+
+    cfg = OfflineBenchConfig(
+        dataset="fixture", reconstructors=("idw", "spectrum_surveying"), trajectory_km=(), geometry_visible=(1.0,)
+    )
+    with pytest.raises(
+        ValueError,
+        match=r"reconstructor 'spectrum_surveying' on dataset 'fixture', whose grid is 2 altitude layers "
+        r"\(10, 30 m\) of 25 × 25 cells failed .*--dataset fixture.*spectrum_surveying@<weights file>",
+    ):
+        run_offline_benchmark(cfg, progress=lambda _: None, store_dir=tmp_path)
+    assert not (tmp_path / "fields.jsonl").exists() or not (tmp_path / "fields.jsonl").read_text()
+
+
 @pytest.fixture(scope="module")
 def layer_features_script():
     return load_script("gp_dkl_layer_features")  # once: it registers a reconstructor

@@ -43,8 +43,9 @@ from uram_sim.fileio import JsonLinesStore, atomic_write_bytes, atomic_write_csv
 from uram_sim.parallel import run_tasks
 from uram_sim.planning.planners import PLANNERS, make_planner
 from uram_sim.radio.dataset import dataset_dir, load_manifest
-from uram_sim.radio.field import CLIP_DB
-from uram_sim.recon.registry import RECONSTRUCTORS, reconstructor_weights_file
+from uram_sim.radio.field import CLIP_DB, grid_from_doc
+from uram_sim.recon.preflight import check_answers_grid, empty_observation
+from uram_sim.recon.registry import RECONSTRUCTORS, make_reconstructor, reconstructor_weights_file
 from uram_sim.recon.unet import native_bf16
 from uram_sim.registry import source_digest
 from uram_sim.settings import changed_settings
@@ -199,6 +200,16 @@ def run_task(
     return {"key": task.key} | result.row() | {"planner": task.planner}  # the name the table is keyed by
 
 
+def check_reconstructors(specs: Iterable[str], env: RadioMappingConfig) -> None:
+    """Each reconstructor answers ``env``'s dataset's grid (built as the episodes build it), so a
+    mismatch stops the run before any episode is flown, with a message that names it
+    (:func:`~uram_sim.recon.preflight.check_answers_grid`), not inside a worker."""
+    grid = grid_from_doc(load_manifest(dataset_dir(env.dataset))["grid"])
+    for spec in specs:
+        reconstructor = make_reconstructor(spec, **env.reconstructor_kwargs)
+        check_answers_grid(spec, reconstructor, empty_observation(grid), env.dataset)
+
+
 def task_provenance(
     task: Task,
     env: RadioMappingConfig,
@@ -323,6 +334,7 @@ def run_closed_loop(cfg: ClosedLoopConfig, progress: bool = True) -> dict[str, A
     _check_stamp(out, stamp, has_rows=bool(stored))
     valid, stale = _store_rows(stored, provenance)
     pending = [t for t in tasks if t.key not in valid]
+    check_reconstructors(sorted({t.reconstructor for t in pending}), env)
     if stale and progress:
         print(
             f"closed loop: {stale} episodes in {out}/ were flown with other weights, code or fields; flying them again"

@@ -44,6 +44,7 @@ from uram_sim.radio.dataset import dataset_dir, load_manifest
 from uram_sim.radio.field import CLIP_DB
 from uram_sim.recon.belief import Observation, calibration_error, interval_coverage
 from uram_sim.recon.masks import block_geometry_mask, iid_radio_mask, scanner_readings, trajectory_radio_mask
+from uram_sim.recon.preflight import check_answers_grid
 from uram_sim.recon.registry import RECONSTRUCTORS, make_reconstructor, reconstructor_weights_file
 from uram_sim.recon.train import MapSet, load_maps
 from uram_sim.registry import source_digest
@@ -182,13 +183,15 @@ def observe_field(
     return obs, mask
 
 
-def warm_up(reconstructors: Iterable[Any], maps: MapSet, grid: Any, i: int, cfg: OfflineBenchConfig) -> None:
-    """One untimed call of each reconstructor on field ``i``: a cold call (allocator, kernel
-    selection) took 30 ms against 18 ms warm for the Bayesian UNet. Every scored observation
-    and call draws from a seed of its own, so the benchmark's rows do not depend on it."""
+def warm_up(reconstructors: dict[str, Any], maps: MapSet, grid: Any, i: int, cfg: OfflineBenchConfig) -> None:
+    """One untimed call of each reconstructor (by spec) on field ``i``: a cold call (allocator,
+    kernel selection) took 30 ms against 18 ms warm for the Bayesian UNet. Every scored
+    observation and call draws from a seed of its own, so the benchmark's rows do not depend
+    on it. A reconstructor that cannot answer the dataset's grid stops the run here, before
+    any field is scored (:func:`~uram_sim.recon.preflight.check_answers_grid`)."""
     obs, _ = observe_field(maps, grid, i, ("iid", 0.02, 1.0), cfg)
-    for rec in reconstructors:
-        rec.reconstruct(obs)
+    for spec, rec in reconstructors.items():
+        check_answers_grid(spec, rec, obs, cfg.dataset)
 
 
 def timing_twin(name: str, reconstructor: Any) -> Any:
@@ -245,7 +248,7 @@ def run_offline_benchmark(
         if done_rows:
             progress(f"offline benchmark: {len(done_rows)} of {len(picked)} fields already in {store.path}")
 
-    warm_up(recs.values(), maps, grid, picked[0], cfg)
+    warm_up(recs, maps, grid, picked[0], cfg)
     twins = {name: timing_twin(name, rec) for name, rec in recs.items()} if cfg.latency_repeats > 1 else {}
     rows = []
     for done, i in enumerate(picked, start=1):
