@@ -18,7 +18,6 @@ numbers are in ``agents/gp_dkl/card.md``; neither variant was adopted.
 
 from __future__ import annotations
 
-import argparse
 import copy
 from pathlib import Path
 
@@ -26,7 +25,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from uram_sim.bench.recon_offline import OfflineBenchConfig, run_and_report
+from uram_sim.bench.recon_offline import OfflineBenchConfig, headline_experiment_parser, run_and_report
 from uram_sim.recon import gp_dkl
 from uram_sim.recon.registry import register_reconstructor
 from uram_sim.recon.storage import load_torch, save_torch
@@ -125,23 +124,13 @@ class LayerFeaturesReconstructor(gp_dkl.GPDKLReconstructor):
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--dataset", default="uram-150")
+    parser = headline_experiment_parser(__doc__.split("\n\n")[0])
     parser.add_argument("--mode", choices=MODES, required=True)
     parser.add_argument("--steps", type=int, default=gp_dkl.DKLConfig().steps, help="pretraining steps")
-    parser.add_argument("--max-maps", type=int, default=60, help="test fields, spread over the scenes")
-    parser.add_argument("--out-dir", required=True)
     args = parser.parse_args()
     out = Path(args.out_dir)
     weights = pretrain(args.dataset, args.mode, args.steps, out / f"model-{args.mode}.pt")
-    cfg = OfflineBenchConfig(
-        dataset=args.dataset,
-        reconstructors=(f"gp_dkl_layers@{weights}", "gp_dkl"),
-        max_maps=args.max_maps,
-        iid_fractions=(0.02,),
-        trajectory_km=(1.0,),
-        geometry_visible=(1.0,),
-    )
+    cfg = OfflineBenchConfig.headline(args.dataset, (f"gp_dkl_layers@{weights}", "gp_dkl"), args.max_maps)
     run_and_report(cfg, out)
 
 

@@ -13,12 +13,10 @@ numbers are in ``agents/bayes_unet/card.md``; the variant was not adopted.
 
 from __future__ import annotations
 
-import argparse
-
 import numpy as np
 import torch
 
-from uram_sim.bench.recon_offline import OfflineBenchConfig, run_and_report
+from uram_sim.bench.recon_offline import OfflineBenchConfig, headline_experiment_parser, run_and_report
 from uram_sim.recon.bayes_unet import BayesUNetReconstructor
 from uram_sim.recon.belief import Belief, Observation
 from uram_sim.recon.registry import register_reconstructor
@@ -38,7 +36,7 @@ def from_symmetry(t: torch.Tensor, k: int) -> torch.Tensor:
     return torch.rot90(t, -(k % 4), dims=(-2, -1))
 
 
-@register_reconstructor("bayes_unet_symmetries")
+@register_reconstructor("bayes_unet_symmetries", weights_arg="model_path")
 class SymmetryPassesReconstructor(BayesUNetReconstructor):
     """The shipped UNet with pass ``k`` of its S run on the observation under symmetry ``k mod 8``."""
 
@@ -69,19 +67,13 @@ class SymmetryPassesReconstructor(BayesUNetReconstructor):
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--dataset", default="uram-150")
-    parser.add_argument("--max-maps", type=int, default=60, help="test fields, spread over the scenes")
-    parser.add_argument("--out-dir", required=True)
+    parser = headline_experiment_parser(__doc__.split("\n\n")[0])
+    parser.add_argument("--unet", help="the UNet's weights (default: the shipped ones)")
     args = parser.parse_args()
-    cfg = OfflineBenchConfig(
-        dataset=args.dataset,
-        reconstructors=("bayes_unet", "bayes_unet_symmetries"),
-        max_maps=args.max_maps,
-        iid_fractions=(0.02,),
-        trajectory_km=(1.0,),
-        geometry_visible=(1.0,),
-    )
+    specs = ("bayes_unet", "bayes_unet_symmetries")
+    if args.unet:
+        specs = tuple(f"{spec}@{args.unet}" for spec in specs)
+    cfg = OfflineBenchConfig.headline(args.dataset, specs, args.max_maps)
     run_and_report(cfg, args.out_dir)
 
 

@@ -933,6 +933,26 @@ def test_offline_benchmark_refuses_weights_trained_for_another_grid(tmp_path):
     assert not (tmp_path / "fields.jsonl").exists() or not (tmp_path / "fields.jsonl").read_text()
 
 
+def test_gp_dkl_base_kernel_script_holds_the_plain_gp_and_conditions_on_samples(fixture_maps):
+    script = load_script("gp_dkl_base_kernel")  # registers "gp_dkl_base"; nothing else loads it
+    rec = make_reconstructor("gp_dkl_base", fit_steps=3)
+    kernel = script.MixedKernel(rec._kernel, rec.hp)
+    x = torch.rand(5, kernel.deep.log_lengthscale.numel(), dtype=torch.float64)
+    with torch.no_grad():
+        kernel.logit_w.fill_(-50.0)  # w = 0: the plain GP's Matérn on x, y, z in metres
+        base = kernel.outputscale() * script.matern52(
+            x[:, -3:] * script.INPUT_UNIT_M, x[:, -3:] * script.INPUT_UNIT_M, kernel.lengthscale_m()
+        )
+        assert torch.allclose(kernel(x, x), base)
+        kernel.logit_w.fill_(50.0)  # w = 1: the deep kernel's correlation, at the fitted signal
+        deep = rec._kernel(x, x) / rec._kernel.log_outputscale.exp()
+        assert torch.allclose(kernel(x, x), kernel.outputscale() * deep)
+    target, valid = fixture_maps.target[0], fixture_maps.valid[0]
+    belief = rec.reconstruct(_observation(target, valid, 0.05))
+    assert belief.mean.shape == target.shape and np.isfinite(belief.mean).all()
+    assert 0 < rec.last_fit["w"] < 1 and (belief.epistemic_var > 0).all()
+
+
 @pytest.fixture(scope="module")
 def layer_features_script():
     return load_script("gp_dkl_layer_features")  # once: it registers a reconstructor

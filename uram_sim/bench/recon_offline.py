@@ -22,6 +22,7 @@ soon as it is done, so an interrupted run continues where it stopped
 
 from __future__ import annotations
 
+import argparse
 import copy
 import io
 import json
@@ -102,6 +103,19 @@ class OfflineBenchConfig:
         if any(not km > 0 for km in self.trajectory_km):
             raise ValueError(f"trajectory_km must be positive, got {self.trajectory_km}")
 
+    @classmethod
+    def headline(cls, dataset: str, reconstructors: Sequence[str], max_maps: int | None) -> OfflineBenchConfig:
+        """The issue's headline settings alone: 2 % i.i.d. and 1 km flights with the whole
+        height map visible (``--iid 0.02 --flight-km 1 --geometry 1``), as the experiments run."""
+        return cls(
+            dataset=dataset,
+            reconstructors=tuple(reconstructors),
+            max_maps=max_maps,
+            iid_fractions=(0.02,),
+            trajectory_km=(1.0,),
+            geometry_visible=(1.0,),
+        )
+
 
 def belief_metrics(mean: np.ndarray, uncertainty: np.ndarray, truth: np.ndarray, valid: np.ndarray) -> dict[str, float]:
     """RMSE (normalised, dB, per layer) and calibration of one belief against the truth."""
@@ -181,6 +195,16 @@ def observe_field(
         geo,
     )
     return obs, mask
+
+
+def headline_experiment_parser(description: str) -> argparse.ArgumentParser:
+    """The arguments of a script that scores a variant at :meth:`OfflineBenchConfig.headline`'s
+    settings: ``--dataset``, ``--max-maps`` (60) and ``--out-dir``; the script adds its own."""
+    parser = argparse.ArgumentParser(description=description)
+    parser.add_argument("--dataset", default="uram-150")
+    parser.add_argument("--max-maps", type=int, default=60, help="test fields, spread over the scenes")
+    parser.add_argument("--out-dir", required=True)
+    return parser
 
 
 def warm_up(reconstructors: dict[str, Any], maps: MapSet, grid: Any, i: int, cfg: OfflineBenchConfig) -> None:
