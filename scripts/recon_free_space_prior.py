@@ -1,4 +1,4 @@
-"""How good the free-space prior is on the uram-150 evaluation fields (the figures of the
+"""How good the free-space prior is on a dataset's evaluation fields (on uram-150's: the figures of the
 Bayesian UNet card).
 
 For the true transmitter: the share of valid cells in line of sight, how far their ray-traced
@@ -69,7 +69,7 @@ def main() -> None:
             located[keep].append((float(np.linalg.norm(estimate.numpy() - tx)), agree, seconds))
     t = np.array(truth_rows)
     lines = [
-        f"# Free-space prior on {len(t)} uram-150 evaluation fields",
+        f"# Free-space prior on {len(t)} {args.dataset} evaluation fields",
         "",
         f"- Valid cells in line of sight of the true transmitter: {100 * t[:, 0].mean():.1f} %.",
         f"- Ray-traced gain against free space on those cells (ray cells): RMS {np.median(t[:, 1]):.2f} dB "

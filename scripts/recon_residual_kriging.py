@@ -58,10 +58,13 @@ def main() -> None:
     parser.add_argument("--fields", type=int, default=12, help="test fields, spread over the scenes")
     parser.add_argument("--noise-db", type=float, default=2.0)
     parser.add_argument("--gp", action="store_true", help="also the plain GP on the same masks")
+    parser.add_argument(
+        "--unet", default="bayes_unet", help="the UNet's registry spec (bayes_unet@PATH: other weights)"
+    )
     args = parser.parse_args()
     torch.set_num_threads(1)
     maps, grid = load_maps(args.dataset, splits=(args.split,))
-    unet = make_reconstructor("bayes_unet")
+    unet = make_reconstructor(f"bayes_unet@{args.unet}" if args.unet else "bayes_unet")
     gp = make_reconstructor("gp") if args.gp else None
     # residuals have no mean level of their own: the GP's hyperprior is for radio maps
     residual_gp = make_reconstructor("gp_ml") if args.gp else None

@@ -41,6 +41,7 @@ STEP_SHARES = np.linspace(0.125, 1.0, 8)
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--dataset", default="uram-150")
     parser.add_argument("--planner", default="random")
     parser.add_argument("--budget-km", type=float, default=4.0)
     parser.add_argument("--episodes", type=int, default=4, help="the first this many scenes' first episodes")
@@ -51,10 +52,12 @@ def main() -> None:
     torch.set_num_threads(1)
     names = args.reconstructors.split(",")
     recs = {n: make_reconstructor(n) for n in names}
-    env = RadioMappingEnv(RadioMappingConfig(split="eval", budget_km=args.budget_km, reconstructor="idw"))
+    env = RadioMappingEnv(
+        RadioMappingConfig(dataset=args.dataset, split="eval", budget_km=args.budget_km, reconstructor="idw")
+    )
     planner = make_planner(args.planner)
     rows = []
-    for ep in episode_list(ClosedLoopConfig(tx_per_scene=1))[: args.episodes]:
+    for ep in episode_list(ClosedLoopConfig(dataset=args.dataset, tx_per_scene=1))[: args.episodes]:
         run_episode(env, planner, seed=int(ep["seed"]), episode=ep["id"])
         truth, valid, final = env.truth, env.scene.valid, env.observation
         if args.true_heights:

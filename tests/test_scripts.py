@@ -1,0 +1,107 @@
+"""The measurement scripts behind the cards run end to end on the fixture dataset.
+
+Each runs its ``main`` as its command line would, on the smallest inputs that exercise every
+step, and its outputs are read back; the figures themselves come from the full runs each
+script's docstring gives.
+"""
+
+from __future__ import annotations
+
+import csv
+import sys
+
+import pytest
+import torch
+from conftest import load_script
+
+
+@pytest.fixture
+def run_script(monkeypatch):
+    threads = torch.get_num_threads()
+
+    def run(name: str, *argv: str) -> None:
+        monkeypatch.setattr(sys, "argv", [f"{name}.py", *argv])
+        load_script(name).main()
+
+    yield run
+    torch.set_num_threads(threads)  # a script may set its own
+
+
+def _rows(path):
+    with path.open(newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def test_gp_hyperprior_script_fits_maps_and_writes_the_prior_they_imply(tmp_path, run_script):
+    run_script("gp_hyperprior", "--dataset", "fixture", "--maps", "2", "--steps", "5", "--out-dir", str(tmp_path))
+    fits = _rows(tmp_path / "fits.csv")
+    assert len(fits) == 2 and all(float(r["lengthscale_x_m"]) > 0 and float(r["noise"]) > 0 for r in fits)
+    summary = (tmp_path / "summary.md").read_text()
+    assert "on `fixture` (2 training maps" in summary and "GPHyperprior(" in summary
+
+
+def test_free_space_prior_script_locates_the_transmitter_from_samples(tmp_path, run_script):
+    out = tmp_path / "free-space.md"
+    run_script("recon_free_space_prior", "--dataset", "fixture", "--fields", "1", "--keep", "0.05", "--out", str(out))
+    text = out.read_text()
+    assert text.startswith("# Free-space prior on 1 fixture evaluation fields")
+    assert "| 5 % |" in text and "nan" not in text
+
+
+def test_uncertainty_vs_samples_script_follows_each_reconstructor_along_a_flight(tmp_path, run_script):
+    argv = ("--dataset", "fixture", "--fields", "1", "--reconstructors", "gp_dkl,idw", "--out-dir", str(tmp_path))
+    run_script("recon_uncertainty_vs_samples", *argv)
+    rows = _rows(tmp_path / "rows.csv")
+    assert {r["reconstructor"] for r in rows} == {"gp_dkl", "idw"}
+    for name in ("gp_dkl", "idw"):
+        counts = [int(r["n"]) for r in rows if r["reconstructor"] == name]
+        assert counts == sorted(counts) and counts[0] == 1 and len(counts) >= 3
+    assert "gp_dkl" in (tmp_path / "summary.md").read_text()
+
+
+@pytest.fixture(scope="module")
+def fixture_unet(tmp_path_factory):
+    """A one-epoch UNet for the fixture's 2 layers (the shipped one reads uram-150's 4)."""
+    from uram_sim.recon.train import TrainConfig, train_bayes_unet
+    from uram_sim.recon.unet import UNetConfig
+
+    out = tmp_path_factory.mktemp("unet")
+    cfg = TrainConfig(dataset="fixture", out_dir=str(out), epochs=1, batch_size=4, unet=UNetConfig(layers=2, width=8))
+    train_bayes_unet(cfg, progress=False)
+    return out / "model.pt"
+
+
+def test_residual_kriging_script_conditions_the_unets_belief_on_its_samples(fixture_unet, run_script, capsys):
+    run_script("recon_residual_kriging", "--dataset", "fixture", "--fields", "1", "--gp", "--unet", str(fixture_unet))
+    table = capsys.readouterr().out
+    for variant in ("| unet |", "| gp |", "UNet + GP fitted to its residuals", "a=2 l=32 m"):
+        assert table.count(variant) == 2, variant  # once per mask: i.i.d. and flight
+    assert "nan" not in table
+
+
+def test_test_time_symmetries_script_scores_the_variant_beside_the_unet(fixture_unet, tmp_path, run_script):
+    run_script(
+        "recon_test_time_symmetries",
+        "--dataset",
+        "fixture",
+        "--max-maps",
+        "1",
+        "--unet",
+        str(fixture_unet),
+        "--out-dir",
+        str(tmp_path),
+    )
+    rows = _rows(tmp_path / "summary.csv")
+    names = {r["reconstructor"] for r in rows}
+    assert names == {f"bayes_unet@{fixture_unet}", f"bayes_unet_symmetries@{fixture_unet}"}
+    assert all(0 < float(r["rmse"]) < 1 for r in rows) and len(rows) == 4  # 2 % i.i.d. and 1 km flights
+
+
+def test_sample_replay_script_scores_each_reconstructor_on_a_flights_growing_samples(tmp_path, run_script):
+    argv = ("--dataset", "fixture", "--budget-km", "0.1", "--episodes", "1", "--reconstructors", "idw,gp_dkl")
+    run_script("recon_sample_replay", *argv, "--out-dir", str(tmp_path))
+    rows = _rows(tmp_path / "replay.csv")
+    assert len(rows) == 8 * 2 and {r["reconstructor"] for r in rows} == {"idw", "gp_dkl"}
+    cells = [int(r["observed_cells"]) for r in rows if r["reconstructor"] == "idw"]
+    assert cells == sorted(cells) and cells[-1] > 0  # the samples of ever more of the flight
+    assert "| 1.000 |" in (tmp_path / "README.md").read_text()
