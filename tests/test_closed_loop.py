@@ -164,6 +164,13 @@ def test_closed_loop_rejects_bad_settings(tmp_path):
         r"of 25 × 25 cells failed \(RuntimeError: .*train them on this dataset.*bayes_unet@<weights file>",
     ):
         run_closed_loop(_bench(tmp_path, reconstructors=("bayes_unet",)), progress=False)
+    # and the shipped policy reads 4 × 50 × 50 uncertainties and 16 candidates
+    with pytest.raises(
+        ValueError,
+        match=r"planner 'ppo' was trained on .*gives \{'agent': \(4,\), 'candidates': \(16, 6\), "
+        r"'uncertainty': \(2, 25, 25\)\}.*`uram-sim train policy --dataset fixture`",
+    ):
+        run_closed_loop(_bench(tmp_path, planners=("ppo", "greedy")), progress=False)
     episodes = tmp_path / "bench" / "episodes.jsonl"
     assert not episodes.exists() or not episodes.read_text()
     with pytest.raises(ValueError, match="damaged"):

@@ -42,9 +42,9 @@ from uram_sim.envs.rollout import run_episode
 from uram_sim.fileio import JsonLinesStore, atomic_write_bytes, atomic_write_csv, atomic_write_text, file_sha256
 from uram_sim.parallel import run_tasks
 from uram_sim.planning.planners import PLANNERS, make_planner
+from uram_sim.preflight import check_answers_grid, check_planner_reads, empty_observation
 from uram_sim.radio.dataset import dataset_dir, load_manifest
-from uram_sim.radio.field import CLIP_DB, grid_from_doc
-from uram_sim.recon.preflight import check_answers_grid, empty_observation
+from uram_sim.radio.field import CLIP_DB
 from uram_sim.recon.registry import RECONSTRUCTORS, make_reconstructor, reconstructor_weights_file
 from uram_sim.recon.unet import native_bf16
 from uram_sim.registry import source_digest
@@ -200,14 +200,24 @@ def run_task(
     return {"key": task.key} | result.row() | {"planner": task.planner}  # the name the table is keyed by
 
 
-def check_reconstructors(specs: Iterable[str], env: RadioMappingConfig) -> None:
-    """Each reconstructor answers ``env``'s dataset's grid (built as the episodes build it), so a
-    mismatch stops the run before any episode is flown, with a message that names it
-    (:func:`~uram_sim.recon.preflight.check_answers_grid`), not inside a worker."""
-    grid = grid_from_doc(load_manifest(dataset_dir(env.dataset))["grid"])
-    for spec in specs:
-        reconstructor = make_reconstructor(spec, **env.reconstructor_kwargs)
-        check_answers_grid(spec, reconstructor, empty_observation(grid), env.dataset)
+def check_parts(tasks: Iterable[Task], env: RadioMappingConfig, planner_kwargs: dict[str, dict[str, Any]]) -> None:
+    """Each reconstructor answers ``env``'s dataset's grid and each planner reads its
+    observations (both built as the episodes build them), so a part trained for another grid
+    stops the run before any episode is flown, with a message that names it
+    (:mod:`uram_sim.preflight`), not inside a worker."""
+    tasks = list(tasks)
+    if not tasks:
+        return
+    probe = RadioMappingEnv(replace(env, split="eval", reconstructor="idw", reconstructor_kwargs={}))
+    try:
+        for spec in sorted({t.reconstructor for t in tasks}):
+            reconstructor = make_reconstructor(spec, **env.reconstructor_kwargs)
+            check_answers_grid(spec, reconstructor, empty_observation(probe.grid), env.dataset)
+        for spec in sorted({t.planner for t in tasks}):
+            planner = make_planner(spec, **planner_kwargs.get(spec, {}))
+            check_planner_reads(spec, planner, probe.observation_space, env.dataset, probe.grid)
+    finally:
+        probe.close()
 
 
 def task_provenance(
@@ -334,7 +344,7 @@ def run_closed_loop(cfg: ClosedLoopConfig, progress: bool = True) -> dict[str, A
     _check_stamp(out, stamp, has_rows=bool(stored))
     valid, stale = _store_rows(stored, provenance)
     pending = [t for t in tasks if t.key not in valid]
-    check_reconstructors(sorted({t.reconstructor for t in pending}), env)
+    check_parts(pending, env, cfg.planner_kwargs)
     if stale and progress:
         print(
             f"closed loop: {stale} episodes in {out}/ were flown with other weights, code or fields; flying them again"

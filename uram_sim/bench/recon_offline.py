@@ -41,11 +41,11 @@ from scipy import stats as sps
 from uram_sim.bench.machine import gemm_gflops
 from uram_sim.bench.paired import paired_differences
 from uram_sim.fileio import JsonLinesStore, atomic_write_bytes, atomic_write_csv, atomic_write_text, file_sha256
+from uram_sim.preflight import check_answers_grid
 from uram_sim.radio.dataset import dataset_dir, load_manifest
 from uram_sim.radio.field import CLIP_DB
 from uram_sim.recon.belief import Observation, calibration_error, interval_coverage
 from uram_sim.recon.masks import block_geometry_mask, iid_radio_mask, scanner_readings, trajectory_radio_mask
-from uram_sim.recon.preflight import check_answers_grid
 from uram_sim.recon.registry import RECONSTRUCTORS, make_reconstructor, reconstructor_weights_file
 from uram_sim.recon.train import MapSet, load_maps
 from uram_sim.registry import source_digest
@@ -212,7 +212,7 @@ def warm_up(reconstructors: dict[str, Any], maps: MapSet, grid: Any, i: int, cfg
     kernel selection) took 30 ms against 18 ms warm for the Bayesian UNet. Every scored
     observation and call draws from a seed of its own, so the benchmark's rows do not depend
     on it. A reconstructor that cannot answer the dataset's grid stops the run here, before
-    any field is scored (:func:`~uram_sim.recon.preflight.check_answers_grid`)."""
+    any field is scored (:func:`~uram_sim.preflight.check_answers_grid`)."""
     obs, _ = observe_field(maps, grid, i, ("iid", 0.02, 1.0), cfg)
     for spec, rec in reconstructors.items():
         check_answers_grid(spec, rec, obs, cfg.dataset)

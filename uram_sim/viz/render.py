@@ -12,7 +12,7 @@ from uram_sim.envs.radio_mapping import RadioMappingConfig, RadioMappingEnv
 from uram_sim.envs.rollout import EpisodeResult, run_episode
 from uram_sim.fileio import atomic_write_bytes, atomic_write_text
 from uram_sim.planning.planners import make_planner
-from uram_sim.recon.preflight import check_answers_grid, empty_observation
+from uram_sim.preflight import check_answers_grid, check_planner_reads, empty_observation
 from uram_sim.sim.flight import Trajectory
 from uram_sim.viz.episode import EpisodeVideoConfig, belief_png, write_episode_video
 from uram_sim.viz.recording import write_episode_recording
@@ -46,9 +46,10 @@ class RenderConfig:
 def render_episode(cfg: RenderConfig, progress: Any = print) -> dict[str, Any]:
     """Fly the episode with its history and write the outputs; returns the summary."""
     env = RadioMappingEnv(cfg.env)
-    # a reconstructor trained for another grid fails in its first update, deep inside torch
-    check_answers_grid(cfg.env.reconstructor, env.reconstructor, empty_observation(env.grid), cfg.env.dataset)
     planner = make_planner(cfg.planner)
+    # parts trained for another grid fail in the episode's first step, deep inside torch or SB3
+    check_answers_grid(cfg.env.reconstructor, env.reconstructor, empty_observation(env.grid), cfg.env.dataset)
+    check_planner_reads(cfg.planner, planner, env.observation_space, cfg.env.dataset, env.grid)
     episode, seed = cfg.episode, cfg.seed
     if episode is None and env.episodes:
         episode, seed = env.episodes[0]["id"], int(env.episodes[0]["seed"])
