@@ -56,6 +56,8 @@ def test_import_osm_writes_city_tiles_and_summary(tmp_path, helsinki_pbf, capsys
         (["bench", "recon", "--dataset", "nosuch", "--out-dir", "b"], "--dataset 'nosuch': no dataset at"),
         # the shipped UNet is trained on uram-150's 4 layers; the fixture has 2
         (["render", "--dataset", "fixture", "--out-dir", "o"], "'bayes_unet' on dataset 'fixture', whose grid is 2"),
+        (["train", "policy", "--dataset", "fixture", "--out-dir", "p"], "'bayes_unet' on dataset 'fixture', whose"),
+        (["bench", "env", "--dataset", "fixture"], "'bayes_unet' on dataset 'fixture', whose grid is 2"),
         (
             ["render", "--dataset", "fixture", "--reconstructor", "idw", "--planner", "ppo", "--out-dir", "o"],
             "planner 'ppo' was trained on observations {'agent': (4,), 'candidates': (16, 6), "

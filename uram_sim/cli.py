@@ -540,7 +540,9 @@ def cmd_train_spectrum_surveying(args: argparse.Namespace) -> None:
 def cmd_bench_env(args: argparse.Namespace) -> None:
     from uram_sim.bench.env_speed import env_benchmark_markdown, run_env_benchmark
     from uram_sim.envs.radio_mapping import RadioMappingConfig
+    from uram_sim.preflight import check_reconstructor_for_dataset
 
+    check_reconstructor_for_dataset(args.reconstructor, args.dataset)
     cfg = RadioMappingConfig(dataset=args.dataset, split=args.split, reconstructor=args.reconstructor)
     result = run_env_benchmark(cfg, steps=args.steps, threads=args.threads)
     _report(env_benchmark_markdown(result), result, args.json_out)
@@ -550,7 +552,10 @@ def cmd_train_policy(args: argparse.Namespace) -> None:
     from uram_sim.envs.radio_mapping import RadioMappingConfig
     from uram_sim.policy.network import PolicyNetConfig
     from uram_sim.policy.train import PPOConfig, train_policy
+    from uram_sim.preflight import check_reconstructor_for_dataset
 
+    # else a reconstructor trained for another grid fails in every environment worker at once
+    check_reconstructor_for_dataset(args.reconstructor, args.dataset)
     env = RadioMappingConfig(
         dataset=args.dataset,
         split=args.split,

@@ -16,7 +16,10 @@ from typing import Any
 import numpy as np
 
 from uram_sim.city.grid import GridSpec
+from uram_sim.radio.dataset import dataset_dir, load_manifest
+from uram_sim.radio.field import grid_from_doc
 from uram_sim.recon.belief import Observation
+from uram_sim.recon.registry import make_reconstructor
 
 
 def empty_observation(grid: GridSpec) -> Observation:
@@ -58,6 +61,13 @@ def check_answers_grid(spec: str, reconstructor: Any, observation: Observation, 
     if belief.mean.shape != (layers, rows, cols):
         raise ValueError(f"{where} answered a belief of shape {belief.mean.shape}; {fix}")
     return belief
+
+
+def check_reconstructor_for_dataset(spec: str, dataset: str, **kwargs: Any) -> None:
+    """:func:`check_answers_grid` for the reconstructor ``spec`` names, built with ``kwargs``, on
+    an observation of dataset ``dataset``'s grid with no sample."""
+    grid = grid_from_doc(load_manifest(dataset_dir(dataset))["grid"])
+    check_answers_grid(spec, make_reconstructor(spec, **kwargs), empty_observation(grid), dataset)
 
 
 def check_planner_reads(spec: str, planner: Any, observation_space: Any, dataset: str, grid: GridSpec) -> None:
