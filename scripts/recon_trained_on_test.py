@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from dataclasses import replace
 
 from uram_sim.recon.train import TrainConfig, load_maps, train_bayes_unet
 
@@ -36,6 +37,7 @@ def main() -> None:
     cfg = TrainConfig(
         dataset=args.dataset, out_dir=args.out_dir, epochs=args.epochs, val_fraction=0.0, threads=args.threads
     )
+    cfg = replace(cfg, unet=replace(cfg.unet, layers=maps[0].target.shape[1]))  # the dataset's altitude layers
     start = time.perf_counter()
     stats = train_bayes_unet(cfg, maps=maps)
     print(json.dumps(stats | {"seconds": round(time.perf_counter() - start)}, indent=1, default=float))

@@ -10,6 +10,7 @@ from __future__ import annotations
 import csv
 import sys
 
+import numpy as np
 import pytest
 import torch
 from conftest import load_script
@@ -105,3 +106,37 @@ def test_sample_replay_script_scores_each_reconstructor_on_a_flights_growing_sam
     cells = [int(r["observed_cells"]) for r in rows if r["reconstructor"] == "idw"]
     assert cells == sorted(cells) and cells[-1] > 0  # the samples of ever more of the flight
     assert "| 1.000 |" in (tmp_path / "README.md").read_text()
+
+
+def test_trained_on_test_script_trains_the_recipe_on_the_test_fields(tmp_path, run_script, capsys):
+    from uram_sim.recon import make_reconstructor
+    from uram_sim.recon.belief import Observation
+    from uram_sim.recon.train import load_maps
+
+    out = tmp_path / "unet"
+    run_script(
+        "recon_trained_on_test", "--dataset", "fixture", "--epochs", "1", "--threads", "1", "--out-dir", str(out)
+    )
+    maps, grid = load_maps("fixture", splits=("rl", "eval"))
+    assert f"training on {len(maps.target)} test fields" in capsys.readouterr().out
+    # weights for the fixture's 2 layers (the recipe's own 4 would not load on it)
+    empty = np.zeros_like(maps.target[0])
+    obs = Observation(grid, empty, empty.astype(np.int32), maps.height[0], np.ones(grid.shape, bool))
+    belief = make_reconstructor(f"bayes_unet@{out / 'model.pt'}").reconstruct(obs)
+    assert belief.mean.shape == maps.target[0].shape and np.isfinite(belief.mean).all()
+
+
+@pytest.mark.slow
+def test_radio_experiments_script_traces_every_variant_of_the_dataset_card(tmp_path, run_script):
+    out = tmp_path / "experiments.md"
+    run_script(
+        "radio_experiments", "--dataset", "fixture", "--scenes", "1", "--tx", "1", "--samples", "1e4", "--out", str(out)
+    )
+    lines = out.read_text().splitlines()
+    rows = [line.strip("| ").split(" | ") for line in lines if line.startswith("| ") and "| variant |" not in line]
+    assert [r[0] for r in rows] == [
+        "concrete walls, brick roofs",
+        "all concrete",
+        "with diffuse reflection (scattering coefficient 0.3)",
+    ]
+    assert all(0 <= float(r[1]) <= 100 for r in rows)  # no-ray cells %
