@@ -83,7 +83,7 @@ def main() -> None:
             noise.extend(r.convergence["rms_db_half"])
             secs.append(sec)
             both = np.isfinite(r.gain_db) & np.isfinite(r0.gain_db) & valid[None]
-            diffs.append((r.gain_db - r0.gain_db)[both] if both.any() else np.zeros(0))
+            diffs.append(r.gain_db[both] - r0.gain_db[both])  # only where both reached: −inf − −inf is NaN
         d = np.concatenate(diffs)
         cmp = "–" if name == "concrete walls, brick roofs" else f"{d.mean():+.2f} / {np.sqrt(np.mean(d**2)):.2f}"
         lines.append(f"| {name} | {100 * np.mean(holes):.2f} | {np.median(noise):.2f} | {np.mean(secs):.0f} | {cmp} |")
