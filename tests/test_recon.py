@@ -940,13 +940,14 @@ def test_gp_dkl_base_kernel_script_holds_the_plain_gp_and_conditions_on_samples(
     x = torch.rand(5, kernel.deep.log_lengthscale.numel(), dtype=torch.float64)
     with torch.no_grad():
         kernel.logit_w.fill_(-50.0)  # w = 0: the plain GP's Matérn on x, y, z in metres
-        base = kernel.outputscale() * script.matern52(
-            x[:, -3:] * script.INPUT_UNIT_M, x[:, -3:] * script.INPUT_UNIT_M, kernel.lengthscale_m()
-        )
+        xyz_m = x[:, -3:] * script.INPUT_UNIT_M
+        assert torch.allclose(kernel.lengthscale_m(), torch.tensor(rec.hp.lengthscale_m, dtype=torch.float64))
+        r = math.sqrt(5.0) * torch.cdist(xyz_m / kernel.lengthscale_m(), xyz_m / kernel.lengthscale_m())
+        base = kernel.log_outputscale.exp() * (1 + r + r * r / 3) * torch.exp(-r)
         assert torch.allclose(kernel(x, x), base)
         kernel.logit_w.fill_(50.0)  # w = 1: the deep kernel's correlation, at the fitted signal
         deep = rec._kernel(x, x) / rec._kernel.log_outputscale.exp()
-        assert torch.allclose(kernel(x, x), kernel.outputscale() * deep)
+        assert torch.allclose(kernel(x, x), kernel.log_outputscale.exp() * deep)
     target, valid = fixture_maps.target[0], fixture_maps.valid[0]
     belief = rec.reconstruct(_observation(target, valid, 0.05))
     assert belief.mean.shape == target.shape and np.isfinite(belief.mean).all()
