@@ -50,7 +50,8 @@ def check_answers_grid(spec: str, reconstructor: Any, observation: Observation, 
     layers, (rows, cols) = len(grid.layer_heights_m), grid.shape
     where = f"reconstructor {spec!r} on dataset {dataset!r}, whose grid is {_grid_words(grid)}"
     fix = (
-        "trained weights answer only the grid they were trained on: train them on this dataset "
+        "trained weights answer only the grid they were trained on; if these were trained on another, "
+        "train them on this dataset "
         f"(`uram-sim train --help` lists the trainers, each with --dataset {dataset}) and pass "
         f"{spec.split('@')[0]}@<weights file>"
     )

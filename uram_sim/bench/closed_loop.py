@@ -42,10 +42,10 @@ from uram_sim.envs.rollout import run_episode
 from uram_sim.fileio import JsonLinesStore, atomic_write_bytes, atomic_write_csv, atomic_write_text, file_sha256
 from uram_sim.parallel import run_tasks
 from uram_sim.planning.planners import PLANNERS, make_planner
-from uram_sim.preflight import check_planner_reads, check_reconstructor_for_dataset
+from uram_sim.preflight import check_answers_grid, check_planner_reads, empty_observation
 from uram_sim.radio.dataset import dataset_dir, load_manifest
 from uram_sim.radio.field import CLIP_DB
-from uram_sim.recon.registry import RECONSTRUCTORS, reconstructor_weights_file
+from uram_sim.recon.registry import RECONSTRUCTORS, make_reconstructor, reconstructor_weights_file
 from uram_sim.recon.unet import native_bf16
 from uram_sim.registry import source_digest
 from uram_sim.settings import changed_settings
@@ -211,7 +211,8 @@ def check_parts(tasks: Iterable[Task], env: RadioMappingConfig, planner_kwargs: 
     probe = RadioMappingEnv(replace(env, split="eval", reconstructor="idw", reconstructor_kwargs={}))
     try:
         for spec in sorted({t.reconstructor for t in tasks}):
-            check_reconstructor_for_dataset(spec, env.dataset, **env.reconstructor_kwargs)
+            reconstructor = make_reconstructor(spec, **env.reconstructor_kwargs)
+            check_answers_grid(spec, reconstructor, empty_observation(probe.grid), env.dataset)
         for spec in sorted({t.planner for t in tasks}):
             planner = make_planner(spec, **planner_kwargs.get(spec, {}))
             check_planner_reads(spec, planner, probe.observation_space, env.dataset, probe.grid)
