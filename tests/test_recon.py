@@ -954,6 +954,36 @@ def test_gp_dkl_base_kernel_script_holds_the_plain_gp_and_conditions_on_samples(
     assert 0 < rec.last_fit["w"] < 1 and (belief.epistemic_var > 0).all()
 
 
+def test_gp_dkl_model_average_script_mixes_the_two_gps_by_their_scores(fixture_maps):
+    script = load_script("gp_dkl_model_average")  # registers "gp_avg_*"; nothing else loads it
+    # the closed-form leave-one-out density equals conditioning on the other samples one by one
+    rng = np.random.default_rng(0)
+    a = torch.as_tensor(rng.normal(size=(6, 6)))
+    k, r = a @ a.T + 0.5 * torch.eye(6, dtype=torch.float64), torch.as_tensor(rng.normal(size=6))
+    evidence, loo = script.log_densities(k, r)
+    brute = 0.0
+    for i in range(6):
+        rest = [j for j in range(6) if j != i]
+        mean = k[i, rest] @ torch.linalg.solve(k[rest][:, rest], r[rest])
+        var = k[i, i] - k[i, rest] @ torch.linalg.solve(k[rest][:, rest], k[rest, i])
+        brute += float(torch.distributions.Normal(mean, var.sqrt()).log_prob(r[i]))
+    assert loo == pytest.approx(brute, rel=1e-9)
+    assert evidence == pytest.approx(float(torch.distributions.MultivariateNormal(torch.zeros(6), k).log_prob(r)))
+    target, valid = fixture_maps.target[0], fixture_maps.valid[0]
+    obs = _observation(target, valid, 0.05)
+    avg, loo_rec = make_reconstructor("gp_avg_avg"), make_reconstructor("gp_avg_loo")
+    both = avg.dkl.reconstruct(obs), avg.gp.reconstruct(obs)
+    mixed = avg.reconstruct(obs)
+    assert np.allclose(mixed.mean, (both[0].mean + both[1].mean) / 2, atol=1e-6)
+    # the mixture's spread holds both members' and the gap between their means
+    gap = (both[0].mean.astype(np.float64) - both[1].mean) ** 2 / 4
+    expected = (both[0].epistemic_var + both[1].epistemic_var) / 2 + gap
+    assert np.allclose(mixed.epistemic_var, expected, rtol=1e-4, atol=1e-7)
+    weighted = loo_rec.reconstruct(obs)
+    w = loo_rec.last_weight_dkl
+    assert 0 <= w <= 1 and np.allclose(weighted.mean, w * both[0].mean + (1 - w) * both[1].mean, atol=1e-6)
+
+
 @pytest.fixture(scope="module")
 def layer_features_script():
     return load_script("gp_dkl_layer_features")  # once: it registers a reconstructor
