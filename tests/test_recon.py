@@ -984,6 +984,21 @@ def test_gp_dkl_model_average_script_mixes_the_two_gps_by_their_scores(fixture_m
     assert 0 <= w <= 1 and np.allclose(weighted.mean, w * both[0].mean + (1 - w) * both[1].mean, atol=1e-6)
 
 
+def test_gp_dkl_scale_refit_script_fits_only_the_kernels_scale(fixture_maps):
+    load_script("gp_dkl_scale_refit")  # registers "gp_dkl_signal" and "gp_dkl_scale"
+    target, valid = fixture_maps.target[0], fixture_maps.valid[0]
+    obs = _observation(target, valid, 0.05)
+    for variant, fitted in (("signal", {"outputscale"}), ("scale", {"outputscale", "noise"})):
+        rec = make_reconstructor(f"gp_dkl_{variant}", fit_steps=5)
+        pretrained = {k: v.clone() for k, v in rec._kernel.state_dict().items()}
+        belief = rec.reconstruct(obs)
+        assert belief.mean.shape == target.shape and np.isfinite(belief.mean).all()
+        assert set(rec.last_fit) == fitted
+        for name, value in pretrained.items():  # the shipped kernel itself is left as it was
+            assert torch.equal(rec._kernel.state_dict()[name], value)
+        assert rec.last_fit["outputscale"] != pytest.approx(float(pretrained["log_outputscale"].exp()), rel=1e-6)
+
+
 @pytest.fixture(scope="module")
 def layer_features_script():
     return load_script("gp_dkl_layer_features")  # once: it registers a reconstructor
