@@ -19,6 +19,7 @@ numbers are in ``agents/gp_dkl/card.md``; neither variant was adopted.
 from __future__ import annotations
 
 import copy
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -30,6 +31,9 @@ from uram_sim.recon import gp_dkl
 from uram_sim.recon.registry import register_reconstructor
 from uram_sim.recon.storage import load_torch, save_torch
 from uram_sim.recon.train import load_maps
+
+# the pretraining of session 32's figures; since session 34 the default averages 8 maps per step
+SESSION_32_RECIPE = {"maps_per_step": 1, "learning_rate": 0.01}
 
 MODES = ("layers", "gain")
 
@@ -59,7 +63,8 @@ class LayerKernel(gp_dkl.DeepKernel):
 
 def layered_model(mode: str, layer_heights_m: list[float]) -> gp_dkl.GPDKL:
     """The shipped GP-DKL's architecture with :class:`LayerKernel` (and, for ``layers``, a CNN
-    with a feature set per layer); ``gain`` starts from the shipped weights."""
+    with a feature set per layer); ``gain`` starts from the shipped weights (the card's figures
+    from those before session 34, whose features were saturated)."""
     cfg = gp_dkl.DKLConfig()
     model = gp_dkl.GPDKL(cfg)
     if mode == "layers":
@@ -76,32 +81,15 @@ def layered_model(mode: str, layer_heights_m: list[float]) -> gp_dkl.GPDKL:
 
 
 def pretrain(dataset: str, mode: str, steps: int, out: Path) -> Path:
-    """Pretrain a variant as ``uram-sim train gp-dkl`` does, and save it beside its mode."""
+    """Pretrain a variant as ``uram-sim train gp-dkl`` did in session 32 (one map per step at
+    0.01: :data:`SESSION_32_RECIPE`), and save it beside its mode."""
     maps, grid = load_maps(dataset)
-    cfg = gp_dkl.DKLConfig()
+    cfg = replace(gp_dkl.DKLConfig(steps=steps), **SESSION_32_RECIPE)
     torch.manual_seed(cfg.seed)
-    rng = np.random.default_rng(cfg.seed)
     model = layered_model(mode, list(grid.layer_heights_m))
-    heights = torch.tensor(grid.layer_heights_m, dtype=torch.float32)
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.learning_rate)
-    for step in range(steps):
-        i = int(rng.integers(len(maps.target)))
-        geo = rng.random(grid.shape) < rng.uniform(0, 1)
-        phi = model.features(np.where(geo, maps.height[i], 0.0), geo)
-        layer, row, col = np.nonzero(maps.valid[i])
-        pick = rng.choice(len(layer), size=min(cfg.cells_per_map, len(layer)), replace=False)
-        cells = (torch.from_numpy(a[pick]) for a in (layer, row, col))
-        x = gp_dkl._inputs(phi, *cells, heights, grid.cell_m, grid.shape)
-        y = torch.from_numpy(maps.target[i][layer[pick], row[pick], col[pick]]).float()
-        loss = -gp_dkl.gp_log_marginal(model.kernel, x, y) / len(y)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        if step % 100 == 0:
-            print(f"{mode} pretraining step {step}: -log p / n = {loss.item():.4f}")
-    levels = np.array([t[v].mean() for t, v in zip(maps.target, maps.valid, strict=True)])
+    gp_dkl.pretrain_gp_dkl(maps, grid, cfg, progress=True, model=model)
     record = {"state_dict": model.state_dict(), "mode": mode, "layer_heights_m": list(grid.layer_heights_m)}
-    save_torch(record | {"mean_prior": (float(levels.mean()), float(levels.var()))}, out)
+    save_torch(record | {"mean_prior": model.mean_prior}, out)
     if mode == "gain":
         print("gains per layer:", np.round(model.kernel.gain.detach().numpy(), 3))
     return out

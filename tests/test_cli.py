@@ -81,6 +81,22 @@ def test_train_recon_takes_the_network_layers_from_the_dataset(tmp_path, capsys)
     assert "trained" in capsys.readouterr().out
 
 
+def test_train_gp_dkl_reports_whether_the_features_ended_alive(tmp_path, capsys, monkeypatch):
+    import torch
+
+    from uram_sim.recon import gp_dkl
+
+    out = tmp_path / "dkl"
+    argv = ["train", "gp-dkl", "--dataset", "fixture", "--steps", "2", "--maps-per-step", "2", "--out-dir", str(out)]
+    assert main(argv) == 0
+    stats = torch.load(out / "model.pt", weights_only=False)["stats"]
+    text = capsys.readouterr().out
+    assert f"spread over a training map's cells {stats['feature_spread']:.3f}" in text and "saturated" not in text
+    monkeypatch.setattr(gp_dkl, "feature_spread", lambda model, heights: 0.0)  # as the weights before session 34
+    assert main(argv) == 0
+    assert "warning: the feature CNN ended saturated" in capsys.readouterr().out
+
+
 def test_dataset_build_continues_a_dataset_as_it_was_planned(tmp_path, monkeypatch, capsys):
     import shutil
 

@@ -999,6 +999,29 @@ def test_gp_dkl_scale_refit_script_fits_only_the_kernels_scale(fixture_maps):
         assert rec.last_fit["outputscale"] != pytest.approx(float(pretrained["log_outputscale"].exp()), rel=1e-6)
 
 
+def test_gp_dkl_no_features_script_drops_phi_from_the_kernel():
+    script = load_script("gp_dkl_no_features")  # registers "gp_dkl_no_features"
+    rec = make_reconstructor("gp_dkl_no_features")
+    shipped = make_reconstructor("gp_dkl")
+    f = rec.model.config.features
+    x = torch.rand(4, f + 3, dtype=torch.float64)
+    other_phi = torch.cat([-x[:, :f], x[:, f:]], dim=1)  # the same cells, other surroundings
+    with torch.no_grad():
+        assert torch.allclose(rec._kernel(x, x), rec._kernel(other_phi, other_phi), atol=1e-9)
+        assert torch.equal(rec._kernel.log_lengthscale[-3:], shipped._kernel.log_lengthscale[-3:])
+    assert script.FEATURE_OFF_LENGTHSCALE > 1e3
+
+
+def test_gp_dkl_pretraining_averages_maps_and_the_feature_spread_tells_a_saturated_cnn(fixture_maps):
+    from uram_sim.recon.gp_dkl import DKLConfig, feature_spread, pretrain_gp_dkl
+
+    model = pretrain_gp_dkl(fixture_maps, GRID, DKLConfig(steps=3, cells_per_map=50, maps_per_step=2))
+    assert model.mean_prior is not None and 0 < feature_spread(model, fixture_maps.height) < 1
+    with torch.no_grad():
+        model.cnn.net[-2].bias.fill_(-1e4)  # the tanh saturated on every cell: φ is one constant
+    assert feature_spread(model, fixture_maps.height) == 0.0
+
+
 @pytest.fixture(scope="module")
 def layer_features_script():
     return load_script("gp_dkl_layer_features")  # once: it registers a reconstructor

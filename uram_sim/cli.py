@@ -481,15 +481,23 @@ def cmd_bench_recon(args: argparse.Namespace) -> None:
 
 
 def cmd_train_gp_dkl(args: argparse.Namespace) -> None:
-    from uram_sim.recon.gp_dkl import DKLConfig, pretrain_gp_dkl, save_gp_dkl
+    from uram_sim.recon.gp_dkl import DKLConfig, feature_spread, pretrain_gp_dkl, save_gp_dkl
     from uram_sim.recon.train import load_maps
 
     maps, grid = load_maps(args.dataset)
-    model = pretrain_gp_dkl(maps, grid, DKLConfig(steps=args.steps, seed=args.seed), progress=True)
+    config = DKLConfig(steps=args.steps, maps_per_step=args.maps_per_step, seed=args.seed)
+    model = pretrain_gp_dkl(maps, grid, config, progress=True)
+    spread = feature_spread(model, maps.height)
     out = Path(args.out_dir) / "model.pt"
     out.parent.mkdir(parents=True, exist_ok=True)
-    save_gp_dkl(model, out, {"dataset": args.dataset, "train_maps": len(maps.target), "steps": args.steps})
-    print(f"wrote {out}")
+    stats = {"dataset": args.dataset, "train_maps": len(maps.target), "steps": args.steps, "feature_spread": spread}
+    save_gp_dkl(model, out, stats)
+    print(f"wrote {out}: φ's spread over a training map's cells {spread:.3f}")
+    if spread < 0.01:
+        print(
+            "warning: the feature CNN ended saturated (φ is about one constant, so the kernel reads the "
+            "coordinates alone); pretrain again with another --seed or more --maps-per-step"
+        )
 
 
 def cmd_train_gp_att(args: argparse.Namespace) -> None:
@@ -865,6 +873,7 @@ def build_parser() -> argparse.ArgumentParser:
     tdkl.add_argument("--dataset", default="uram-150")
     tdkl.add_argument("--out-dir", default="agents/gp_dkl")
     tdkl.add_argument("--steps", type=_count, default=600)
+    tdkl.add_argument("--maps-per-step", type=_count, default=8, help="maps each step's likelihood averages")
     tdkl.add_argument("--seed", type=_seed, default=0)
     tdkl.set_defaults(func=cmd_train_gp_dkl)
 

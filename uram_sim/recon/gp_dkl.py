@@ -42,16 +42,23 @@ class DKLConfig:
         features: Size of φ.
         width: Channels of the feature CNN.
         cells_per_map: Cells drawn per map per pretraining step.
+        maps_per_step: Maps whose marginal likelihoods each pretraining step averages.
         steps: Pretraining steps.
         learning_rate: Adam step size.
         seed: Seed of the cell draws and the initialisation.
+
+    Until session 34 each step took one map at a step size of 0.01. That gradient is so noisy
+    that φ's spread over a map swung between 0.002 and 0.5 during a run, and the weights
+    shipped then ended with the CNN's tanh saturated on every cell: φ was one constant and the
+    kernel a Matérn on the coordinates alone. Eight maps per step at 0.003 end with φ alive.
     """
 
     features: int = 4
     width: int = 16
     cells_per_map: int = 400
+    maps_per_step: int = 8
     steps: int = 600
-    learning_rate: float = 0.01
+    learning_rate: float = 0.003
     seed: int = 0
 
 
@@ -155,25 +162,31 @@ def gp_log_marginal(kernel: DeepKernel, x: torch.Tensor, y: torch.Tensor) -> tor
     return -0.5 * (r * alpha).sum() - torch.log(torch.diagonal(chol)).sum() - 0.5 * len(x) * math.log(2 * math.pi)
 
 
-def pretrain_gp_dkl(maps: Any, grid: Any, config: DKLConfig | None = None, progress: bool = False) -> GPDKL:
-    """Fit the feature CNN, length scales, signal and noise variance on training maps."""
+def pretrain_gp_dkl(
+    maps: Any, grid: Any, config: DKLConfig | None = None, progress: bool = False, model: GPDKL | None = None
+) -> GPDKL:
+    """Fit the feature CNN, length scales, signal and noise variance on training maps.
+
+    Each step averages the marginal likelihood of ``cells_per_map`` random cells over
+    ``maps_per_step`` random maps, each with its own random share of the height map visible.
+    ``model`` (a :class:`GPDKL` or a variant of it) is pretrained in place of a fresh one."""
     cfg = config or DKLConfig()
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
-    model = GPDKL(cfg)
+    model = model if model is not None else GPDKL(cfg)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.learning_rate)
     heights = torch.tensor(grid.layer_heights_m, dtype=torch.float32)
     for step in range(cfg.steps):
-        i = int(rng.integers(len(maps.target)))
-        geo_share = rng.uniform(0, 1)
-        geo = rng.random(grid.shape) < geo_share  # what the camera saw, cell by cell
-        phi = model.features(np.where(geo, maps.height[i], 0.0), geo)
-        layer, row, col = np.nonzero(maps.valid[i])
-        pick = rng.choice(len(layer), size=min(cfg.cells_per_map, len(layer)), replace=False)
-        lt, rt, ct = (torch.from_numpy(a[pick]) for a in (layer, row, col))
-        x = _inputs(phi, lt, rt, ct, heights, grid.cell_m, grid.shape)
-        y = torch.from_numpy(maps.target[i][layer[pick], row[pick], col[pick]]).float()
-        loss = -gp_log_marginal(model.kernel, x, y) / len(y)
+        loss = torch.zeros(())
+        for i in rng.integers(len(maps.target), size=cfg.maps_per_step):
+            geo = rng.random(grid.shape) < rng.uniform(0, 1)  # what the camera saw, cell by cell
+            phi = model.features(np.where(geo, maps.height[i], 0.0), geo)
+            layer, row, col = np.nonzero(maps.valid[i])
+            pick = rng.choice(len(layer), size=min(cfg.cells_per_map, len(layer)), replace=False)
+            lt, rt, ct = (torch.from_numpy(a[pick]) for a in (layer, row, col))
+            x = _inputs(phi, lt, rt, ct, heights, grid.cell_m, grid.shape)
+            y = torch.from_numpy(maps.target[i][layer[pick], row[pick], col[pick]]).float()
+            loss = loss - gp_log_marginal(model.kernel, x, y) / len(y) / cfg.maps_per_step
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -182,6 +195,15 @@ def pretrain_gp_dkl(maps: Any, grid: Any, config: DKLConfig | None = None, progr
     levels = np.array([t[v].mean() for t, v in zip(maps.target, maps.valid, strict=True)])
     model.mean_prior = (float(levels.mean()), float(levels.var()))
     return model
+
+
+def feature_spread(model: GPDKL, heights_m: np.ndarray) -> float:
+    """φ's standard deviation over the cells of each ``(N, H, W)`` height map (all of it
+    visible), averaged over maps and features: 0 when the CNN's tanh is saturated everywhere and
+    the kernel sees the coordinates alone (features lie in [−1, 1])."""
+    with torch.no_grad():
+        spreads = [float(model.features(h, np.ones(h.shape, bool)).std(dim=(1, 2)).mean()) for h in heights_m]
+    return float(np.mean(spreads))
 
 
 def save_gp_dkl(model: GPDKL, path: str | Path, stats: dict[str, Any] | None = None) -> None:
