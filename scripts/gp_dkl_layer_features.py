@@ -63,17 +63,14 @@ class LayerKernel(gp_dkl.DeepKernel):
 
 def layered_model(mode: str, layer_heights_m: list[float]) -> gp_dkl.GPDKL:
     """The shipped GP-DKL's architecture with :class:`LayerKernel` (and, for ``layers``, a CNN
-    with a feature set per layer); ``gain`` starts from the shipped weights (the card's figures
-    from those before session 34, whose features were saturated)."""
+    with a feature set per layer); ``gain`` starts from the shipped weights' first member (the
+    card's figures from the weights before session 34, whose features were saturated)."""
     cfg = gp_dkl.DKLConfig()
     model = gp_dkl.GPDKL(cfg)
     if mode == "layers":
         model.cnn = gp_dkl.FeatureCNN(cfg.features * len(layer_heights_m), cfg.width)
     else:
-        shipped = load_torch(
-            gp_dkl.DEFAULT_MODEL, what="pretrained GP-DKL", fix="pretrain it with `uram-sim train gp-dkl`"
-        )
-        model.load_state_dict(shipped["state_dict"])
+        model.load_state_dict(gp_dkl.gp_dkl_members(gp_dkl.DEFAULT_MODEL)[0]["state_dict"])
     kernel = LayerKernel(cfg.features, layer_heights_m, mode)
     kernel.load_state_dict(model.kernel.state_dict(), strict=False)
     model.kernel = kernel

@@ -29,7 +29,7 @@ import torch
 from uram_sim.bench.recon_offline import OfflineBenchConfig, headline_experiment_parser, run_and_report
 from uram_sim.recon.baselines import GPReconstructor, fit_gp
 from uram_sim.recon.belief import Belief, Observation
-from uram_sim.recon.gp_dkl import GPDKLReconstructor, _inputs
+from uram_sim.recon.gp_dkl import GPDKLReconstructor, _inputs, mix_beliefs
 from uram_sim.recon.registry import register_reconstructor
 
 MODES = ("avg", "loo", "evidence")
@@ -89,15 +89,7 @@ class AveragedGPReconstructor:
             dkl_score, gp_score = self._dkl_scores(observation)[pick], self._gp_scores(observation)[pick]
             weight_dkl = float(1 / (1 + np.exp(np.clip(gp_score - dkl_score, -50, 50))))
         self.last_weight_dkl = weight_dkl
-        w = (weight_dkl, 1 - weight_dkl)
-        mean = sum(wi * b.mean for wi, b in zip(w, beliefs, strict=True))
-        second = sum(wi * (b.epistemic_var + b.mean.astype(np.float64) ** 2) for wi, b in zip(w, beliefs, strict=True))
-        aleatoric = sum(wi * b.aleatoric_var for wi, b in zip(w, beliefs, strict=True))
-        return Belief(
-            mean.astype(np.float32),
-            np.maximum(second - mean**2, 1e-8).astype(np.float32),
-            aleatoric.astype(np.float32),
-        )
+        return mix_beliefs(beliefs, (weight_dkl, 1 - weight_dkl))
 
 
 for _mode in MODES:

@@ -88,13 +88,16 @@ def test_train_gp_dkl_reports_whether_the_features_ended_alive(tmp_path, capsys,
 
     out = tmp_path / "dkl"
     argv = ["train", "gp-dkl", "--dataset", "fixture", "--steps", "2", "--maps-per-step", "2", "--out-dir", str(out)]
-    assert main(argv) == 0
-    stats = torch.load(out / "model.pt", weights_only=False)["stats"]
+    assert main([*argv, "--members", "2"]) == 0
+    record = torch.load(out / "model.pt", weights_only=False)
+    stats = record["stats"]
+    assert stats["members"] == 2 and [m["config"]["seed"] for m in record["members"]] == [0, 1]
     text = capsys.readouterr().out
-    assert f"spread over a training map's cells {stats['feature_spread']:.3f}" in text and "saturated" not in text
+    spreads = ", ".join(f"{v:.3f}" for v in stats["feature_spread"])
+    assert f"2 member(s), φ's spread over a training map's cells {spreads}" in text and "saturated" not in text
     monkeypatch.setattr(gp_dkl, "feature_spread", lambda model, heights: 0.0)  # as the weights before session 34
-    assert main(argv) == 0
-    assert "warning: the feature CNN ended saturated" in capsys.readouterr().out
+    assert main([*argv, "--members", "1"]) == 0
+    assert "warning: the feature CNN of member(s) [0] ended saturated" in capsys.readouterr().out
 
 
 def test_dataset_build_continues_a_dataset_as_it_was_planned(tmp_path, monkeypatch, capsys):

@@ -984,6 +984,15 @@ def test_gp_dkl_model_average_script_mixes_the_two_gps_by_their_scores(fixture_m
     assert 0 <= w <= 1 and np.allclose(weighted.mean, w * both[0].mean + (1 - w) * both[1].mean, atol=1e-6)
 
 
+def test_gp_dkl_ensemble_size_script_mixes_the_first_members(fixture_maps):
+    load_script("gp_dkl_ensemble_size")  # registers "gp_dkl_m<k>" and "gp_dkl_first<n>"
+    obs = _observation(fixture_maps.target[0], fixture_maps.valid[0], 0.05)
+    two = make_reconstructor("gp_dkl_first2")
+    first, second = (make_reconstructor(f"gp_dkl_m{k}").reconstruct(obs) for k in (0, 1))
+    assert len(two.members) == 2 and len(make_reconstructor("gp_dkl").members) > 2
+    assert np.allclose(two.reconstruct(obs).mean, (first.mean + second.mean) / 2, atol=1e-6)
+
+
 def test_gp_dkl_scale_refit_script_fits_only_the_kernels_scale(fixture_maps):
     load_script("gp_dkl_scale_refit")  # registers "gp_dkl_signal" and "gp_dkl_scale"
     target, valid = fixture_maps.target[0], fixture_maps.valid[0]
@@ -1002,7 +1011,7 @@ def test_gp_dkl_scale_refit_script_fits_only_the_kernels_scale(fixture_maps):
 def test_gp_dkl_no_features_script_drops_phi_from_the_kernel():
     script = load_script("gp_dkl_no_features")  # registers "gp_dkl_no_features"
     rec = make_reconstructor("gp_dkl_no_features")
-    shipped = make_reconstructor("gp_dkl")
+    shipped = make_reconstructor("gp_dkl").members[0]  # the member the script's default reads
     f = rec.model.config.features
     x = torch.rand(4, f + 3, dtype=torch.float64)
     other_phi = torch.cat([-x[:, :f], x[:, f:]], dim=1)  # the same cells, other surroundings
@@ -1060,10 +1069,12 @@ def test_gp_dkl_pretrains_and_conditions_on_samples(tmp_path, fixture_maps):
     model = pretrain_gp_dkl(fixture_maps, GRID, DKLConfig(steps=30, cells_per_map=150))
     path = tmp_path / "gp_dkl.pt"
     save_gp_dkl(model, path)
-    rec = make_reconstructor("gp_dkl", model_path=path)
+    ensemble = make_reconstructor("gp_dkl", model_path=path)
+    (rec,) = ensemble.members  # a file of one model is an ensemble of one
     target, valid = fixture_maps.target[0], fixture_maps.valid[0]
     obs = _observation(target, valid, 0.05)
     belief = rec.reconstruct(obs)
+    assert np.array_equal(ensemble.reconstruct(obs).mean, belief.mean)
     err = np.sqrt(np.mean((belief.mean - target)[valid] ** 2))
     assert err < np.sqrt(np.mean((target[valid] - target[valid].mean()) ** 2))
     assert belief.epistemic_var[obs.radio_observed].mean() < belief.epistemic_var[~obs.radio_observed & valid].mean()
@@ -1099,7 +1110,7 @@ def test_gp_dkl_pretrains_and_conditions_on_samples(tmp_path, fixture_maps):
     assert np.allclose(none.epistemic_var, float(kernel.log_outputscale.exp().detach()) + level_var, rtol=1e-5)
     # the per-episode refit, still an option, raises the samples' marginal likelihood above
     # the pretrained kernel's
-    refitting = make_reconstructor("gp_dkl", model_path=path, fit_steps=40)
+    refitting = make_reconstructor("gp_dkl", model_path=path, fit_steps=40).members[0]
     with torch.no_grad():
         refit = gp_log_marginal(refitting._episode_kernel(x, y), x, y)
         pretrained = gp_log_marginal(rec.model.kernel.double(), x, y)
@@ -1107,10 +1118,51 @@ def test_gp_dkl_pretrains_and_conditions_on_samples(tmp_path, fixture_maps):
     assert np.isfinite(refitting.reconstruct(obs).mean).all()
     # weights saved before the mean level was kept name the command that makes new ones
     record = torch.load(path, weights_only=False)
-    del record["mean_prior"]
+    (entry,) = record["members"]
+    torch.save(entry | {"stats": {}}, tmp_path / "single.pt")  # one model at the top level, as before session 35
+    assert np.array_equal(
+        make_reconstructor("gp_dkl", model_path=tmp_path / "single.pt").reconstruct(obs).mean, belief.mean
+    )
+    del entry["mean_prior"]
     torch.save(record, tmp_path / "old.pt")
     with pytest.raises(ValueError, match="uram-sim train gp-dkl"):
         make_reconstructor("gp_dkl", model_path=tmp_path / "old.pt")
+    torch.save({"unet": {}}, tmp_path / "other.pt")
+    with pytest.raises(
+        ValueError, match=r"other\.pt holds no GP-DKL weights; pretrain them with `uram-sim train gp-dkl`"
+    ):
+        make_reconstructor("gp_dkl", model_path=tmp_path / "other.pt")
+
+
+def test_gp_dkl_is_the_equal_mixture_of_its_members(tmp_path, fixture_maps):
+    from uram_sim.recon.belief import Belief
+    from uram_sim.recon.gp_dkl import DKLConfig, mix_beliefs, pretrain_gp_dkl, pretrain_gp_dkl_ensemble, save_gp_dkl
+
+    cfg = DKLConfig(steps=3, cells_per_map=50, maps_per_step=2, seed=4)
+    members = pretrain_gp_dkl_ensemble(fixture_maps, GRID, cfg, members=2)
+    # member k is the single model of seed + k
+    single = pretrain_gp_dkl(fixture_maps, GRID, cfg)
+    assert all(torch.equal(v, members[0].state_dict()[k]) for k, v in single.state_dict().items())
+    assert [m.config.seed for m in members] == [4, 5]
+    path = tmp_path / "ensemble.pt"
+    save_gp_dkl(members, path)
+    ensemble = make_reconstructor("gp_dkl", model_path=path)
+    target, valid = fixture_maps.target[0], fixture_maps.valid[0]
+    obs = _observation(target, valid, 0.05)
+    a, b = (m.reconstruct(obs) for m in ensemble.members)
+    assert not np.allclose(a.mean, b.mean)  # other seeds, other kernels
+    mixed = ensemble.reconstruct(obs)
+    assert np.allclose(mixed.mean, (a.mean + b.mean) / 2, atol=1e-6)
+    assert np.allclose(mixed.aleatoric_var, (a.aleatoric_var + b.aleatoric_var) / 2)
+    # the members' disagreement is model uncertainty: the mixture is at least as unsure as its members on average
+    spread = ((a.mean.astype(np.float64) - b.mean) / 2) ** 2
+    assert np.allclose(mixed.epistemic_var, (a.epistemic_var + b.epistemic_var) / 2 + spread, rtol=1e-4, atol=1e-7)
+    with pytest.raises(ValueError, match="an ensemble of 0 members: give at least 1"):
+        pretrain_gp_dkl_ensemble(fixture_maps, GRID, cfg, members=0)
+    with pytest.raises(ValueError, match="holds 2 GP-DKL members: member 2 is not among them"):
+        ensemble.members[0].__class__(path, member=2)
+    with pytest.raises(ValueError, match="different η"):
+        mix_beliefs([a, Belief(b.mean, b.epistemic_var, b.aleatoric_var, eta=0.5)])
 
 
 def test_gp_att_trains_on_samples_alone_and_conditions_on_them(tmp_path, fixture_maps):

@@ -481,22 +481,32 @@ def cmd_bench_recon(args: argparse.Namespace) -> None:
 
 
 def cmd_train_gp_dkl(args: argparse.Namespace) -> None:
-    from uram_sim.recon.gp_dkl import DKLConfig, feature_spread, pretrain_gp_dkl, save_gp_dkl
+    from uram_sim.recon.gp_dkl import DKLConfig, feature_spread, pretrain_gp_dkl_ensemble, save_gp_dkl
     from uram_sim.recon.train import load_maps
 
     maps, grid = load_maps(args.dataset)
     config = DKLConfig(steps=args.steps, maps_per_step=args.maps_per_step, seed=args.seed)
-    model = pretrain_gp_dkl(maps, grid, config, progress=True)
-    spread = feature_spread(model, maps.height)
+    models = pretrain_gp_dkl_ensemble(maps, grid, config, args.members, progress=True)
+    spreads = [feature_spread(m, maps.height) for m in models]
     out = Path(args.out_dir) / "model.pt"
     out.parent.mkdir(parents=True, exist_ok=True)
-    stats = {"dataset": args.dataset, "train_maps": len(maps.target), "steps": args.steps, "feature_spread": spread}
-    save_gp_dkl(model, out, stats)
-    print(f"wrote {out}: φ's spread over a training map's cells {spread:.3f}")
-    if spread < 0.01:
+    stats = {
+        "dataset": args.dataset,
+        "train_maps": len(maps.target),
+        "steps": args.steps,
+        "members": len(models),
+        "feature_spread": spreads,
+    }
+    save_gp_dkl(models, out, stats)
+    print(
+        f"wrote {out}: {len(models)} member(s), φ's spread over a training map's cells "
+        + ", ".join(f"{v:.3f}" for v in spreads)
+    )
+    saturated = [k for k, v in enumerate(spreads) if v < 0.01]
+    if saturated:
         print(
-            "warning: the feature CNN ended saturated (φ is about one constant, so the kernel reads the "
-            "coordinates alone); pretrain again with another --seed or more --maps-per-step"
+            f"warning: the feature CNN of member(s) {saturated} ended saturated (φ is about one constant, so "
+            "the kernel reads the coordinates alone); pretrain again with another --seed or more --maps-per-step"
         )
 
 
@@ -874,7 +884,8 @@ def build_parser() -> argparse.ArgumentParser:
     tdkl.add_argument("--out-dir", default="agents/gp_dkl")
     tdkl.add_argument("--steps", type=_count, default=600)
     tdkl.add_argument("--maps-per-step", type=_count, default=8, help="maps each step's likelihood averages")
-    tdkl.add_argument("--seed", type=_seed, default=0)
+    tdkl.add_argument("--seed", type=_seed, default=0, help="member k is pretrained from seed SEED + k")
+    tdkl.add_argument("--members", type=_count, default=5, help="deep-kernel GPs in the ensemble, mixed equally")
     tdkl.set_defaults(func=cmd_train_gp_dkl)
 
     tatt = train.add_parser("gp-att", help="train GP-ATT (an attentive neural process on the samples alone)")

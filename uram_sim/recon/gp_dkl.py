@@ -11,13 +11,18 @@ training maps' mean levels: at inference a map's constant mean is unknown, Gauss
 those moments, and integrated out, so the posterior variance carries it. The episode's
 observed cells then condition the GP under the pretrained kernel (optionally refitted to
 them first, ``fit_steps``).
+
+The shipped GP-DKL (``gp_dkl``) is a deep ensemble of such GPs: a weights file holds several
+members pretrained alike from different seeds, and the belief is the equal mixture of their
+posteriors (:class:`GPDKLEnsembleReconstructor`).
 """
 
 from __future__ import annotations
 
 import copy
 import math
-from dataclasses import asdict, dataclass
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -197,6 +202,22 @@ def pretrain_gp_dkl(
     return model
 
 
+def pretrain_gp_dkl_ensemble(
+    maps: Any, grid: Any, config: DKLConfig | None = None, members: int = 5, progress: bool = False
+) -> list[GPDKL]:
+    """``members`` GP-DKLs pretrained as :func:`pretrain_gp_dkl`, member k from seed
+    ``config.seed + k`` (so member 0 is the single model of the same config)."""
+    cfg = config or DKLConfig()
+    if members < 1:
+        raise ValueError(f"an ensemble of {members} members: give at least 1")
+    models = []
+    for k in range(members):
+        if progress:
+            print(f"gp-dkl member {k + 1}/{members} (seed {cfg.seed + k})")
+        models.append(pretrain_gp_dkl(maps, grid, replace(cfg, seed=cfg.seed + k), progress))
+    return models
+
+
 def feature_spread(model: GPDKL, heights_m: np.ndarray) -> float:
     """φ's standard deviation over the cells of each ``(N, H, W)`` height map (all of it
     visible), averaged over maps and features: 0 when the CNN's tanh is saturated everywhere and
@@ -206,14 +227,24 @@ def feature_spread(model: GPDKL, heights_m: np.ndarray) -> float:
     return float(np.mean(spreads))
 
 
-def save_gp_dkl(model: GPDKL, path: str | Path, stats: dict[str, Any] | None = None) -> None:
-    record = {"state_dict": model.state_dict(), "config": asdict(model.config), "mean_prior": model.mean_prior}
-    save_torch(record | {"stats": stats or {}}, path)
+def save_gp_dkl(models: GPDKL | Sequence[GPDKL], path: str | Path, stats: dict[str, Any] | None = None) -> None:
+    """Write one GP-DKL or an ensemble of them (atomically) as a weights file of ``gp_dkl``."""
+    members = [models] if isinstance(models, GPDKL) else list(models)
+    entries = [{"state_dict": m.state_dict(), "config": asdict(m.config), "mean_prior": m.mean_prior} for m in members]
+    save_torch({"members": entries, "stats": stats or {}}, path)
 
 
-@register_reconstructor("gp_dkl", weights_arg="model_path")
+def gp_dkl_members(path: str | Path) -> list[dict[str, Any]]:
+    """The members' records of a weights file (``state_dict``, ``config``, ``mean_prior``); a
+    file written before session 35 holds one model at its top level and reads as one member."""
+    record = load_torch(path, what="pretrained GP-DKL", fix="pretrain it with `uram-sim train gp-dkl`")
+    if not isinstance(record, dict) or not ("members" in record or "state_dict" in record):
+        raise ValueError(f"{path} holds no GP-DKL weights; pretrain them with `uram-sim train gp-dkl`")
+    return record.get("members", [record])
+
+
 class GPDKLReconstructor:
-    """GP-DKL conditioned on the episode's observed cells.
+    """One GP-DKL (a member of a weights file) conditioned on the episode's observed cells.
 
     The pretrained kernel conditions on the samples as it is, and the map's constant mean is
     integrated out under the training maps' prior (:class:`GPDKL`'s ``mean_prior``). Until
@@ -232,9 +263,10 @@ class GPDKLReconstructor:
             likelihood, the constant mean then taken as the samples' mean (0: as pretrained,
             the mean integrated out).
         learning_rate: Adam step size of the refit.
+        member: Which of the file's members (0: the first, the only one of a single model).
     """
 
-    name = "gp_dkl"
+    name = "gp_dkl_member"
 
     def __init__(
         self,
@@ -242,8 +274,12 @@ class GPDKLReconstructor:
         max_points: int = 3000,
         fit_steps: int = 0,
         learning_rate: float = 0.05,
+        member: int = 0,
     ) -> None:
-        record = load_torch(model_path, what="pretrained GP-DKL", fix="pretrain it with `uram-sim train gp-dkl`")
+        members = gp_dkl_members(model_path)
+        if not 0 <= member < len(members):
+            raise ValueError(f"{model_path} holds {len(members)} GP-DKL members: member {member} is not among them")
+        record = members[member]
         self.model = GPDKL(DKLConfig(**record["config"]))
         self.model.load_state_dict(record["state_dict"])
         self.model.mean_prior = record.get("mean_prior")
@@ -305,3 +341,49 @@ class GPDKLReconstructor:
             var.numpy().reshape(shape).astype(np.float32),
             np.full(shape, noise, np.float32),
         )
+
+
+def mix_beliefs(beliefs: Sequence[Belief], weights: Sequence[float] | None = None) -> Belief:
+    """The belief of a mixture of ``beliefs`` (equal weights unless given; they sum to 1).
+
+    Its mean is the weighted mean; its aleatoric variance the weighted noise; its epistemic
+    variance the weighted second moment of the members' latent values less the mean's square,
+    so the members' disagreement counts as model uncertainty. The members' η must agree.
+    (Here rather than in :mod:`~uram_sim.recon.belief`, which every reconstructor's code digest
+    covers: the closed-loop stores of the others stay valid.)"""
+    w = np.full(len(beliefs), 1 / len(beliefs)) if weights is None else np.asarray(weights, np.float64)
+    etas = {b.eta for b in beliefs}
+    if len(etas) != 1:
+        raise ValueError(f"a mixture of beliefs with different η {sorted(etas)} has no single U = e + η·a")
+    mean = sum(wi * b.mean.astype(np.float64) for wi, b in zip(w, beliefs, strict=True))
+    second = sum(wi * (b.epistemic_var + b.mean.astype(np.float64) ** 2) for wi, b in zip(w, beliefs, strict=True))
+    aleatoric = sum(wi * b.aleatoric_var.astype(np.float64) for wi, b in zip(w, beliefs, strict=True))
+    return Belief(
+        mean.astype(np.float32),
+        np.maximum(second - mean**2, 1e-8).astype(np.float32),
+        aleatoric.astype(np.float32),
+        etas.pop(),
+    )
+
+
+@register_reconstructor("gp_dkl", weights_arg="model_path")
+class GPDKLEnsembleReconstructor:
+    """GP-DKL as shipped: the equal mixture of the posteriors of every member of a weights file
+    (a deep ensemble, each member a :class:`GPDKLReconstructor` conditioned on the same samples).
+
+    The members are pretrained alike from different seeds, and their features differ: on the 60
+    fields of ``docs/bench/recon-fields-60/`` five single members scored 0.0573–0.0582 at 2 %
+    i.i.d. (the plain GP 0.0576) and their mixture 0.0568 (``agents/gp_dkl/card.md``). Their
+    disagreement enters the epistemic variance (:func:`mix_beliefs`). Keyword arguments go to
+    every member.
+    """
+
+    name = "gp_dkl"
+
+    def __init__(self, model_path: str | Path = DEFAULT_MODEL, **member_settings: Any) -> None:
+        count = len(gp_dkl_members(model_path))
+        self.members = [GPDKLReconstructor(model_path, member=k, **member_settings) for k in range(count)]
+
+    def reconstruct(self, observation: Observation) -> Belief:
+        beliefs = [m.reconstruct(observation) for m in self.members]
+        return beliefs[0] if len(beliefs) == 1 else mix_beliefs(beliefs)
