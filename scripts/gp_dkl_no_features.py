@@ -1,7 +1,7 @@
 """Session 34's ablation: what φ is worth to a GP-DKL.
 
 ``gp_dkl_no_features`` is a GP-DKL (``--weights``, the shipped one by default) with the
-features' length scales made so long that φ drops out: its pretrained Matérn on x, y, z
+features' length scales of every member made so long that φ drops out: its pretrained Matérn on x, y, z
 alone. The offline benchmark scores it beside the same GP-DKL on the same masks
 (``paired.csv``); field for field equal rows mean its kernel does not use its features.
 The numbers are in ``agents/gp_dkl/card.md``.
@@ -17,19 +17,21 @@ import math
 import torch
 
 from uram_sim.bench.recon_offline import OfflineBenchConfig, headline_experiment_parser, run_and_report
-from uram_sim.recon.gp_dkl import DEFAULT_MODEL, GPDKLReconstructor
+from uram_sim.recon.gp_dkl import DEFAULT_MODEL, GPDKLEnsembleReconstructor
 from uram_sim.recon.registry import register_reconstructor
 
 FEATURE_OFF_LENGTHSCALE = 1e6  # in φ's units (it lies in [−1, 1]): any two cells' features are alike
 
 
 @register_reconstructor("gp_dkl_no_features", weights_arg="model_path")
-def featureless_gp_dkl(model_path=DEFAULT_MODEL) -> GPDKLReconstructor:
-    """The GP-DKL of ``model_path`` with a kernel that ignores φ (its coordinates' part as pretrained)."""
-    rec = GPDKLReconstructor(model_path)
+def featureless_gp_dkl(model_path=DEFAULT_MODEL) -> GPDKLEnsembleReconstructor:
+    """The GP-DKL of ``model_path`` with every member's kernel ignoring φ (its coordinates' part
+    as pretrained), so that it pairs with ``gp_dkl@model_path`` member for member."""
+    rec = GPDKLEnsembleReconstructor(model_path)
     rec.name = "gp_dkl_no_features"
     with torch.no_grad():
-        rec._kernel.log_lengthscale[:-3] = math.log(FEATURE_OFF_LENGTHSCALE)
+        for member in rec.members:
+            member._kernel.log_lengthscale[:-3] = math.log(FEATURE_OFF_LENGTHSCALE)
     return rec
 
 

@@ -1010,14 +1010,16 @@ def test_gp_dkl_scale_refit_script_fits_only_the_kernels_scale(fixture_maps):
 
 def test_gp_dkl_no_features_script_drops_phi_from_the_kernel():
     script = load_script("gp_dkl_no_features")  # registers "gp_dkl_no_features"
-    rec = make_reconstructor("gp_dkl_no_features")
-    shipped = make_reconstructor("gp_dkl").members[0]  # the member the script's default reads
-    f = rec.model.config.features
-    x = torch.rand(4, f + 3, dtype=torch.float64)
-    other_phi = torch.cat([-x[:, :f], x[:, f:]], dim=1)  # the same cells, other surroundings
-    with torch.no_grad():
-        assert torch.allclose(rec._kernel(x, x), rec._kernel(other_phi, other_phi), atol=1e-9)
-        assert torch.equal(rec._kernel.log_lengthscale[-3:], shipped._kernel.log_lengthscale[-3:])
+    featureless = make_reconstructor("gp_dkl_no_features")
+    shipped = make_reconstructor("gp_dkl")
+    assert len(featureless.members) == len(shipped.members) > 1
+    for rec, member in zip(featureless.members, shipped.members, strict=True):
+        f = rec.model.config.features
+        x = torch.rand(4, f + 3, dtype=torch.float64)
+        other_phi = torch.cat([-x[:, :f], x[:, f:]], dim=1)  # the same cells, other surroundings
+        with torch.no_grad():
+            assert torch.allclose(rec._kernel(x, x), rec._kernel(other_phi, other_phi), atol=1e-9)
+            assert torch.equal(rec._kernel.log_lengthscale[-3:], member._kernel.log_lengthscale[-3:])
     assert script.FEATURE_OFF_LENGTHSCALE > 1e3
 
 
