@@ -98,6 +98,97 @@ def test_test_time_symmetries_script_scores_the_variant_beside_the_unet(fixture_
     assert all(0 < float(r["rmse"]) < 1 for r in rows) and len(rows) == 4  # 2 % i.i.d. and 1 km flights
 
 
+def _fixture_observation(share: float):
+    """An observation of the fixture's first evaluation field: ``share`` of its valid cells
+    sampled at random (seed 0), the whole height map; and the grid."""
+    from uram_sim.recon.belief import Observation
+    from uram_sim.recon.train import load_maps
+
+    maps, grid = load_maps("fixture", splits=("eval",))
+    observed = maps.valid[0] & (np.random.default_rng(0).random(maps.valid[0].shape) < share)
+    radio = np.where(observed, maps.target[0], 0.0)
+    return Observation(grid, radio, observed.astype(np.int32), maps.height[0], np.ones(grid.shape, bool)), grid
+
+
+def test_test_time_training_script_scores_each_adapted_variant_beside_the_unet(fixture_unet, tmp_path, run_script):
+    argv = ("--dataset", "fixture", "--max-maps", "1", "--unet", str(fixture_unet), "--variants", "2:1e-3,2:1e-3:last")
+    run_script("recon_test_time_training", *argv, "--gp", "--out-dir", str(tmp_path))
+    rows = _rows(tmp_path / "summary.csv")
+    names = {r["reconstructor"] for r in rows}
+    assert names == {f"{n}@{fixture_unet}" for n in ("bayes_unet", "bayes_unet_ttt0", "bayes_unet_ttt1")} | {"gp"}
+    assert all(0 < float(r["rmse"]) < 1 for r in rows) and len(rows) == 8  # 2 % i.i.d. and 1 km flights
+
+
+def test_test_time_training_adapts_to_the_episode_and_restores_the_shipped_weights(fixture_unet):
+
+    script = load_script("recon_test_time_training")
+    obs, grid = _fixture_observation(0.2)
+
+    x = torch.from_numpy(obs.network_input())
+    batch, targets, hidden = script.self_supervised_batch(
+        x, 2, script.Adaptation(copies=4), torch.Generator().manual_seed(0)
+    )
+    assert batch.shape == (4, *x.shape) and targets.shape == hidden.shape == (4, 2, *grid.shape)
+    assert hidden.any() and not (batch[:, 2:4][hidden > 0]).any()  # a hidden cell is neither a value nor a mask
+    assert ((batch[:, 2:4] > 0) | (hidden > 0)).sum() == 4 * obs.radio_observed.sum()  # hides observed cells only
+
+    shipped = script.BayesUNetReconstructor(fixture_unet, seed=3).reconstruct(obs)
+    variant = type(
+        "Adapted", (script.EpisodeAdaptedUNet,), {"adaptation": script.Adaptation(steps=3, learning_rate=1e-2)}
+    )
+    adapted = variant(fixture_unet, seed=3)
+    before = {k: v.clone() for k, v in adapted.model.state_dict().items()}
+    first = adapted.reconstruct(obs)
+    assert all(torch.equal(v, adapted.model.state_dict()[k]) for k, v in before.items())  # restored after the call
+    assert np.abs(first.mean - shipped.mean).max() > 1e-4  # the steps changed the prediction
+    adapted.seed(3)
+    assert np.array_equal(adapted.reconstruct(obs).mean, first.mean)  # seeded: the same adaptation again
+    blocks = script._hidden_cells((2, 50, 50), script.Adaptation(hide="blocks"), torch.Generator().manual_seed(0))
+    assert torch.equal(blocks[0], blocks[1]) and 0 < blocks.float().mean() < 0.5  # whole blocks through the layers
+    assert script.parse_variants("5:1e-3:last:blocks") == [script.Adaptation(5, 1e-3, part="last", hide="blocks")]
+    with pytest.raises(ValueError, match="part must be one of"):
+        script.Adaptation(part="stem")
+    with pytest.raises(SystemExit, match="STEPS:LEARNING_RATE"):
+        script.parse_variants("20")
+
+
+def test_unet_ensemble_script_scores_the_mixture_of_the_members_beliefs(fixture_unet, tmp_path, run_script):
+    from uram_sim.recon import make_reconstructor
+
+    members = f"{fixture_unet},{fixture_unet}"
+    run_script(
+        "recon_unet_ensemble",
+        "--dataset",
+        "fixture",
+        "--max-maps",
+        "1",
+        "--members",
+        members,
+        "--out-dir",
+        str(tmp_path),
+    )
+    rows = _rows(tmp_path / "summary.csv")
+    assert {r["reconstructor"] for r in rows} == {f"bayes_unet@{fixture_unet}", "bayes_unet_ensemble"}
+    assert all(0 < float(r["rmse"]) < 1 for r in rows) and len(rows) == 4
+
+    obs, _ = _fixture_observation(0.1)
+    ensemble = make_reconstructor("bayes_unet_ensemble", seed=5)
+    mixed = ensemble.reconstruct(obs)
+    ensemble.seed(5)
+    alone = [m.reconstruct(obs) for m in ensemble.unets]  # member k seeded from 5 + k
+    assert not np.array_equal(alone[0].mean, alone[1].mean)  # the members' dropout masks differ
+    np.testing.assert_allclose(mixed.mean, (alone[0].mean + alone[1].mean) / 2, atol=1e-6)
+    spread = ((alone[0].mean - alone[1].mean) / 2) ** 2
+    np.testing.assert_allclose(
+        mixed.epistemic_var, (alone[0].epistemic_var + alone[1].epistemic_var) / 2 + spread, atol=1e-6
+    )
+    np.testing.assert_allclose(
+        mixed.uncertainty,
+        mixed.epistemic_var + alone[0].eta * (alone[0].aleatoric_var + alone[1].aleatoric_var) / 2,
+        atol=1e-6,
+    )
+
+
 def test_sample_replay_script_scores_each_reconstructor_on_a_flights_growing_samples(tmp_path, run_script):
     argv = ("--dataset", "fixture", "--budget-km", "0.1", "--episodes", "1", "--reconstructors", "idw,gp_dkl")
     run_script("recon_sample_replay", *argv, "--out-dir", str(tmp_path))
