@@ -27,12 +27,14 @@ import copy
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from uram_sim.bench.recon_offline import OfflineBenchConfig, headline_experiment_parser, run_and_report
 from uram_sim.recon.bayes_unet import DEFAULT_MODEL, BayesUNetReconstructor
 from uram_sim.recon.belief import Belief, Observation
 from uram_sim.recon.registry import register_reconstructor
+from uram_sim.recon.train import _symmetry
 from uram_sim.recon.unet import gaussian_nll
 
 
@@ -86,12 +88,6 @@ HIDE_MODES = ("cells", "blocks")
 HIDE_BLOCK_CELLS = 6  # side of a hidden block [cells], a few times the spacing of a flight's samples
 
 
-def _symmetry(t: torch.Tensor, k: int) -> torch.Tensor:
-    """``t`` ``(…, H, W)`` rotated by ``k mod 4`` quarter turns, then mirrored if ``k ≥ 4``."""
-    t = torch.rot90(t, k % 4, dims=(-2, -1))
-    return torch.flip(t, dims=(-1,)) if k >= 4 else t
-
-
 def _hidden_cells(shape: tuple[int, ...], adaptation: Adaptation, generator: torch.Generator) -> torch.Tensor:
     """Which cells ``(layers, H, W)`` a copy hides: each with probability ``hide_share``, or with
     ``"blocks"`` each :data:`HIDE_BLOCK_CELLS`-square block of a grid at a random offset with that
@@ -120,11 +116,12 @@ def self_supervised_batch(
         copy_x = x.clone()
         copy_x[:layers][hidden] = 0.0
         copy_x[layers : 2 * layers][hidden] = 0.0
-        k = int(torch.randint(0, 8, (1,), generator=generator))
-        inputs.append(_symmetry(copy_x, k))
-        targets.append(_symmetry(x[:layers], k))
-        hidden_cells.append(_symmetry(hidden.float(), k))
-    return torch.stack(inputs), torch.stack(targets), torch.stack(hidden_cells)
+        k = int(torch.randint(0, 8, (1,), generator=generator))  # one of the square's 8 symmetries
+        # training's augmentation, so the copies are turned as the training maps were
+        inputs.append(_symmetry(copy_x.numpy(), k % 4, k >= 4))
+        targets.append(_symmetry(x[:layers].numpy(), k % 4, k >= 4))
+        hidden_cells.append(_symmetry(hidden.float().numpy(), k % 4, k >= 4))
+    return (torch.from_numpy(np.stack(a)) for a in (inputs, targets, hidden_cells))
 
 
 class EpisodeAdaptedUNet(BayesUNetReconstructor):
@@ -137,28 +134,30 @@ class EpisodeAdaptedUNet(BayesUNetReconstructor):
         self.shipped_state = copy.deepcopy(self.model.state_dict())
 
     def reconstruct(self, observation: Observation) -> Belief:
-        net, cfg = self.model, self.adaptation
-        layers = net.config.layers
+        net = self.model
         x = torch.from_numpy(observation.network_input())
-        net.load_state_dict(self.shipped_state)
         masks = torch.Generator().manual_seed(int(torch.randint(0, 2**62, (1,), generator=self.generator)))
+        try:
+            if observation.radio_observed.any():  # else nothing to learn from: the shipped weights predict
+                self._adapt(x, masks)
+            return super().reconstruct(observation)
+        finally:
+            net.load_state_dict(self.shipped_state)  # whatever happened, the next call starts from them
+
+    def _adapt(self, x: torch.Tensor, masks: torch.Generator) -> None:
+        """:class:`Adaptation`'s Adam steps on copies of the network input ``x``, drawn from ``masks``."""
+        net, cfg = self.model, self.adaptation
         optimizer = torch.optim.Adam(cfg.parameters(net), lr=cfg.learning_rate)
         net.train()
         net.set_mc(False, masks)  # training mode's dropout draws from ``masks``
         for _ in range(cfg.steps):
-            inputs, targets, hidden = self_supervised_batch(x, layers, cfg, masks)
-            if not hidden.any():  # nothing observed to learn from: the shipped weights predict
-                break
+            inputs, targets, hidden = self_supervised_batch(x, net.config.layers, cfg, masks)
             mean, logvar = net(inputs.contiguous(memory_format=torch.channels_last))
             loss = gaussian_nll(mean, logvar, targets, hidden, beta=cfg.nll_beta)
             optimizer.zero_grad()
             loss.backward()
             optimizer.step()
         net.eval()
-        try:
-            return super().reconstruct(observation)
-        finally:
-            net.load_state_dict(self.shipped_state)
 
 
 def register_variant(adaptation: Adaptation, index: int) -> str:
@@ -200,9 +199,10 @@ def main() -> None:
     parser.add_argument("--gp", action="store_true", help="score the plain GP on the same masks too")
     args = parser.parse_args()
     variants = parse_variants(args.variants)
-    specs = ["bayes_unet", *(register_variant(a, i) for i, a in enumerate(variants))]
-    for i, a in enumerate(variants):
-        print(f"bayes_unet_ttt{i}: {a}")
+    names = [register_variant(a, i) for i, a in enumerate(variants)]
+    for name, a in zip(names, variants, strict=True):
+        print(f"{name}: {a}")
+    specs = ["bayes_unet", *names]
     if args.unet:
         specs = [f"{spec}@{args.unet}" for spec in specs]
     if args.gp:
