@@ -1136,9 +1136,11 @@ def test_gp_dkl_pretrains_and_conditions_on_samples(tmp_path, fixture_maps):
         make_reconstructor("gp_dkl", model_path=tmp_path / "other.pt")
 
 
-def test_gp_dkl_is_the_equal_mixture_of_its_members(tmp_path, fixture_maps):
+def test_gp_dkl_is_the_equal_mixture_of_its_members(tmp_path, fixture_maps, monkeypatch):
+    from uram_sim.recon import gp_dkl
     from uram_sim.recon.belief import Belief
     from uram_sim.recon.gp_dkl import DKLConfig, mix_beliefs, pretrain_gp_dkl, pretrain_gp_dkl_ensemble, save_gp_dkl
+    from uram_sim.recon.storage import load_torch
 
     cfg = DKLConfig(steps=3, cells_per_map=50, maps_per_step=2, seed=4)
     members = pretrain_gp_dkl_ensemble(fixture_maps, GRID, cfg, members=2)
@@ -1148,7 +1150,10 @@ def test_gp_dkl_is_the_equal_mixture_of_its_members(tmp_path, fixture_maps):
     assert [m.config.seed for m in members] == [4, 5]
     path = tmp_path / "ensemble.pt"
     save_gp_dkl(members, path)
+    reads = []
+    monkeypatch.setattr(gp_dkl, "load_torch", lambda *a, **k: reads.append(a) or load_torch(*a, **k))
     ensemble = make_reconstructor("gp_dkl", model_path=path)
+    assert len(reads) == 1  # the weights file is read once for all its members
     target, valid = fixture_maps.target[0], fixture_maps.valid[0]
     obs = _observation(target, valid, 0.05)
     a, b = (m.reconstruct(obs) for m in ensemble.members)

@@ -264,6 +264,8 @@ class GPDKLReconstructor:
             the mean integrated out).
         learning_rate: Adam step size of the refit.
         member: Which of the file's members (0: the first, the only one of a single model).
+        record: That member's record of :func:`gp_dkl_members`, already read (``model_path``
+            then only names the file in errors): an ensemble reads its file once.
     """
 
     name = "gp_dkl_member"
@@ -275,11 +277,13 @@ class GPDKLReconstructor:
         fit_steps: int = 0,
         learning_rate: float = 0.05,
         member: int = 0,
+        record: dict[str, Any] | None = None,
     ) -> None:
-        members = gp_dkl_members(model_path)
-        if not 0 <= member < len(members):
-            raise ValueError(f"{model_path} holds {len(members)} GP-DKL members: member {member} is not among them")
-        record = members[member]
+        if record is None:
+            members = gp_dkl_members(model_path)
+            if not 0 <= member < len(members):
+                raise ValueError(f"{model_path} holds {len(members)} GP-DKL members: member {member} is not among them")
+            record = members[member]
         self.model = GPDKL(DKLConfig(**record["config"]))
         self.model.load_state_dict(record["state_dict"])
         self.model.mean_prior = record.get("mean_prior")
@@ -381,8 +385,9 @@ class GPDKLEnsembleReconstructor:
     name = "gp_dkl"
 
     def __init__(self, model_path: str | Path = DEFAULT_MODEL, **member_settings: Any) -> None:
-        count = len(gp_dkl_members(model_path))
-        self.members = [GPDKLReconstructor(model_path, member=k, **member_settings) for k in range(count)]
+        self.members = [
+            GPDKLReconstructor(model_path, record=record, **member_settings) for record in gp_dkl_members(model_path)
+        ]
 
     def reconstruct(self, observation: Observation) -> Belief:
         beliefs = [m.reconstruct(observation) for m in self.members]
