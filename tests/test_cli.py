@@ -1,3 +1,5 @@
+from dataclasses import asdict
+
 import pytest
 
 from uram_sim.city import load_city
@@ -118,6 +120,23 @@ def test_dataset_build_continues_a_dataset_as_it_was_planned(tmp_path, monkeypat
         assert main(argv + layout) == 0
     # its own two transmitters per scene, not the ten of uram-150's defaults
     assert [cfg.quality == dataset.fixture_config().quality for cfg in planned] == [True, True]
+
+
+def test_dataset_build_sets_the_transmitters_per_call_of_a_new_dataset_only(tmp_path, capsys):
+    from uram_sim.radio.dataset import fixture_config, load_manifest
+
+    folder = tmp_path / "alone"
+    argv = ["dataset", "build", "--name", "alone", "--out-dir", str(folder)]
+    assert main([*argv, "--layout", "fixture", "--tx-per-call", "1", "--max-scenes", "1"]) == 0
+    manifest = load_manifest(folder)
+    assert manifest["config"]["radio"] == {**asdict(fixture_config().radio), "tx_per_call": 1}  # nothing else moved
+    assert sum(1 for s in manifest["scenes"] if s.get("sha256")) == 1
+    capsys.readouterr()
+    assert main([*argv, "--tx-per-call", "5"]) == 2
+    err = capsys.readouterr().err
+    assert "was planned to trace 1 transmitter(s) per solver call" in err and "--tx-per-call 5" in err
+    assert main([*argv, "--tx-per-call", "1", "--max-scenes", "1"]) == 0  # the same value goes on
+    assert sum(1 for s in load_manifest(folder)["scenes"] if s.get("sha256")) == 2
 
 
 def test_a_weights_file_that_does_not_load_is_named_before_any_work(tmp_path, capsys):

@@ -218,7 +218,7 @@ def test_trained_on_test_script_trains_the_recipe_on_the_test_fields(tmp_path, r
 
 
 @pytest.mark.slow
-def test_radio_experiments_script_traces_every_variant_of_the_dataset_card(tmp_path, run_script):
+def test_radio_experiments_script_traces_every_variant_of_the_dataset_card(tmp_path, run_script, capsys):
     out = tmp_path / "experiments.md"
     run_script(
         "radio_experiments", "--dataset", "fixture", "--scenes", "1", "--tx", "1", "--samples", "1e4", "--out", str(out)
@@ -229,5 +229,14 @@ def test_radio_experiments_script_traces_every_variant_of_the_dataset_card(tmp_p
         "concrete walls, brick roofs",
         "all concrete",
         "with diffuse reflection (scattering coefficient 0.3)",
+        "each transmitter traced alone (the dataset's calls trace 5 together)",
     ]
     assert all(0 <= float(r[1]) <= 100 for r in rows)  # no-ray cells %
+    for r in rows:  # per layer: the overall share is their mean weighted by each layer's valid cells
+        per_layer = [float(v) for v in r[2].split(" / ")]
+        assert len(per_layer) == 2 and min(per_layer) - 0.05 <= float(r[1]) <= max(per_layer) + 0.05  # 10, 30 m
+    # one transmitter: traced alone is the same call as the reference's
+    assert rows[3][1:3] == rows[0][1:3] and [abs(float(v)) for v in rows[3][5].split(" / ")] == [0, 0]
+    with pytest.raises(SystemExit):
+        run_script("radio_experiments", "--dataset", "fixture", "--variants", "alone,bogus")
+    assert "--variants bogus: no such variant; choose from concrete, diffuse, alone" in capsys.readouterr().err

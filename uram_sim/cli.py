@@ -349,6 +349,14 @@ def cmd_dataset_build(args: argparse.Namespace) -> None:
                 "or --out-dir, or leave --samples out to continue this one"
             )
         cfg = planned
+    if args.tx_per_call is not None:
+        if existing.is_file() and args.tx_per_call != cfg.radio.tx_per_call:
+            raise UsageError(
+                f"{existing.parent} was planned to trace {cfg.radio.tx_per_call} transmitter(s) per solver call; "
+                f"a build cannot change that (--tx-per-call {args.tx_per_call}): its fields would be traced two "
+                "ways. Build a new dataset with --name or --out-dir, or leave --tx-per-call out to continue this one"
+            )
+        cfg = replace(cfg, radio=replace(cfg.radio, tx_per_call=args.tx_per_call))
     if args.tx_per_scene is not None or args.samples is not None:
         quality = {
             k: Quality(
@@ -806,6 +814,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="transmitters per scene in the splits built (paper: 25); a larger count extends a built dataset",
     )
     dbuild.add_argument("--samples", type=_positive, help="rays per transmitter in every split (paper scale: 1e8)")
+    dbuild.add_argument(
+        "--tx-per-call",
+        type=_count,
+        help="transmitters of a scene traced together in one Sionna call (default: the layout's, 5). 1 samples "
+        "diffraction better in the same time, since a call spreads its diffraction samples over the wedges all "
+        "its transmitters light (uram-150's card measures it); a new dataset only",
+    )
     dbuild.add_argument("--workers", type=_count, default=1, help="scenes in parallel")
     dbuild.add_argument("--executor", choices=("local", "ray"), default="local")
     dbuild.add_argument("--splits", default="train,rl,eval", help="which splits to build now")
