@@ -17,6 +17,7 @@ from uram_sim.radio.dataset import (
     build_dataset,
     load_manifest,
     manifest_config,
+    threads_per_worker,
     verify_dataset,
 )
 from uram_sim.radio.field import load_shard
@@ -85,6 +86,31 @@ def test_build_resumes_and_extends(tmp_path):
     seed = built[0]["seed"]
     assert after.metadata["seed_by_tx"] == [seed, seed + 1000]  # each part's trace seed, not the last one's
     verify_dataset(folder)
+
+
+def test_on_one_drjit_thread_a_build_is_the_same_bit_for_bit(tmp_path):
+    import drjit as dr
+
+    threads = dr.thread_count()
+    shards = []
+    for copy in ("a", "b"):
+        build_dataset(micro_config(tx=2), tmp_path / copy, show_bar=False, progress=lambda _: None, drjit_threads=1)
+        assert dr.thread_count() == threads  # the process's count is set back
+        manifest = load_manifest(tmp_path / copy)
+        shards.append([load_shard(tmp_path / copy / s["shard"]) for s in manifest["scenes"]])
+    for a, b in zip(*shards, strict=True):
+        assert a.metadata["drjit_threads"] == b.metadata["drjit_threads"] == 1
+        assert np.array_equal(a.gain_db, b.gain_db) and a.convergence == b.convergence
+    with pytest.raises(ValueError, match="drjit_threads must be at least 1, got 0"):
+        build_dataset(micro_config(), tmp_path / "c", show_bar=False, drjit_threads=0)
+
+
+def test_local_workers_share_the_cores_among_their_ray_tracers():
+    assert threads_per_worker(1, "local", cores=16) is None  # one worker: Dr.Jit's own, every core
+    assert threads_per_worker(2, "local", cores=2) == 1
+    assert threads_per_worker(3, "local", cores=16) == 5
+    assert threads_per_worker(4, "local", cores=2) == 1
+    assert threads_per_worker(4, "ray", cores=2) is None  # Ray's tasks may run on other machines
 
 
 def test_an_extension_stays_in_the_splits_built(tmp_path):

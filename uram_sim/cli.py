@@ -375,6 +375,7 @@ def cmd_dataset_build(args: argparse.Namespace) -> None:
         splits=args.splits.split(","),
         max_scenes=args.max_scenes,
         retrace=[v for v in (args.retrace or "").split(",") if v],
+        drjit_threads=args.drjit_threads,
     )
     built = sum(1 for s in manifest["scenes"] if s.get("sha256") and s["tx_done"] >= s["tx_count"])
     print(
@@ -822,6 +823,13 @@ def build_parser() -> argparse.ArgumentParser:
         "its transmitters light (uram-150's card measures it); a new dataset only",
     )
     dbuild.add_argument("--workers", type=_count, default=1, help="scenes in parallel")
+    dbuild.add_argument(
+        "--drjit-threads",
+        type=_count,
+        help="threads each worker's ray tracer runs on (default: the cores shared among local workers, or all "
+        "for one). 1 builds every field the same bit for bit from the plan; --workers 2 --drjit-threads 1 on 2 "
+        "cores is also the fastest",
+    )
     dbuild.add_argument("--executor", choices=("local", "ray"), default="local")
     dbuild.add_argument("--splits", default="train,rl,eval", help="which splits to build now")
     dbuild.add_argument("--max-scenes", type=_count, help="stop after this many scenes")

@@ -294,17 +294,33 @@ def manifest_config(manifest: dict[str, Any]) -> DatasetConfig:
 _TRACER: SionnaTracer | None = None
 
 
-def _tracer(radio: RadioConfig) -> SionnaTracer:
+def _tracer(radio: RadioConfig, threads: int | None) -> SionnaTracer:
     global _TRACER  # one tracer per worker process keeps Sionna's kernels warm across scenes
-    if _TRACER is None or _TRACER.config != radio:
-        _TRACER = SionnaTracer(radio)
+    if _TRACER is None or _TRACER.config != radio or _TRACER.threads != threads:
+        _TRACER = SionnaTracer(radio, threads)
     return _TRACER
 
 
+def threads_per_worker(workers: int, executor: str, cores: int | None = None) -> int | None:
+    """Dr.Jit threads for each of ``workers`` local processes: the cores shared among them, so
+    that they do not oversubscribe the machine (``None``, Dr.Jit's every core, for one worker
+    or for Ray, whose tasks may run on other machines)."""
+    if executor != "local" or workers == 1:
+        return None
+    if cores is None:
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    return max(1, cores // workers)
+
+
 def build_scene_shard(
-    folder: str, scene: dict[str, Any], grid_doc: dict[str, Any], radio_doc: dict[str, Any]
+    folder: str,
+    scene: dict[str, Any],
+    grid_doc: dict[str, Any],
+    radio_doc: dict[str, Any],
+    drjit_threads: int | None = None,
 ) -> dict[str, Any]:
-    """Trace one scene's missing transmitters and write its shard (runs in a worker)."""
+    """Trace one scene's missing transmitters on ``drjit_threads`` (see :class:`SionnaTracer`)
+    and write its shard (runs in a worker)."""
     root = Path(folder)
     grid = grid_from_doc(grid_doc)
     radio = replace(RadioConfig(**radio_doc), samples_per_tx=scene["samples_per_tx"], runs=scene["runs"])
@@ -320,7 +336,7 @@ def build_scene_shard(
     positions = np.array([t["position_m"] for t in scene["transmitters"][: scene["tx_count"]]], dtype=float)
     kinds = tuple(t["kind"] for t in scene["transmitters"][: scene["tx_count"]])
     t0 = time.perf_counter()
-    result = _tracer(radio).trace(city, positions[done:], grid, seed=scene["seed"] + 1000 * done)
+    result = _tracer(radio, drjit_threads).trace(city, positions[done:], grid, seed=scene["seed"] + 1000 * done)
     gain = result.gain_db if have is None else np.concatenate([have.gain_db, result.gain_db])
     conv = (
         result.convergence
@@ -371,6 +387,7 @@ def build_dataset(
     progress: Callable[[str], None] = tqdm.write,
     show_bar: bool = True,
     retrace: Iterable[str] = (),
+    drjit_threads: int | None = None,
 ) -> dict[str, Any]:
     """Plan (if new) and build a dataset, resuming a partial one.
 
@@ -387,10 +404,16 @@ def build_dataset(
         retrace: Scenes (ids) whose transmitters are placed again from their scene seed, as
             :func:`place_transmitters` places them now, and traced again, whatever their split
             (what :func:`verify_dataset` asks for when a transmitter sits inside a building).
+        drjit_threads: Dr.Jit threads each worker traces on (default:
+            :func:`threads_per_worker`). 1 makes every field the same bit for bit when built
+            again from the plan (see :class:`SionnaTracer`); with as many local workers as
+            cores it costs nothing.
 
     Returns:
         The manifest.
     """
+    if drjit_threads is not None and drjit_threads < 1:
+        raise ValueError(f"drjit_threads must be at least 1, got {drjit_threads}")
     folder = folder or DATASETS_DIR / cfg.name
     folder.mkdir(parents=True, exist_ok=True)
     splits = tuple(splits)
@@ -441,7 +464,8 @@ def build_dataset(
             f"{result['build_seconds']:.0f} s"
         )
 
-    tasks = [(str(folder), s, manifest["grid"], radio_doc) for s in pending]
+    threads = drjit_threads if drjit_threads is not None else threads_per_worker(workers, executor)
+    tasks = [(str(folder), s, manifest["grid"], radio_doc, threads) for s in pending]
     for result in run_tasks(build_scene_shard, tasks, executor=executor, workers=workers):
         record(result)
     bar.close()

@@ -182,14 +182,26 @@ class SionnaTracer:
 
     Args:
         config: Ray-tracing settings.
+        threads: Threads Dr.Jit runs the solver's kernels on while this tracer traces (``None``:
+            as Dr.Jit is set, by default every core). On one thread a trace is the same bit for
+            bit from its seed (on one machine and software); on more, the solver's parallel
+            atomic writes order the wedges it found for diffraction as the threads happen to
+            finish, so the same seed samples other diffraction points (on a uram-150 scene, 5
+            transmitters at 1e6 rays: 199 cells reached in one trace and not the other, up to
+            49 dB apart where both were reached; without diffraction, 1e-5 dB apart, the order
+            of atomic additions).
     """
 
-    def __init__(self, config: RadioConfig | None = None) -> None:
+    def __init__(self, config: RadioConfig | None = None, threads: int | None = None) -> None:
+        if threads is not None and threads < 1:
+            raise ValueError(f"threads must be at least 1 (or None for Dr.Jit's own count), got {threads}")
         self.config = config or RadioConfig()
+        self.threads = threads
         self.rt = import_sionna_rt()
+        import drjit as dr
         import mitsuba as mi
 
-        self.mi = mi
+        self.dr, self.mi = dr, mi
         self._solver = self.rt.RadioMapSolver()
 
     def _load(self, city: City, folder: Path):
@@ -235,7 +247,17 @@ class SionnaTracer:
         return gain
 
     def trace(self, city: City, tx_positions_m: np.ndarray, grid: GridSpec, seed: int) -> TraceResult:
-        """Converged path gain [dB] ``(T, layers, H, W)`` for the transmitters of one scene."""
+        """Converged path gain [dB] ``(T, layers, H, W)`` for the transmitters of one scene, on
+        the tracer's ``threads`` (Dr.Jit's thread count is the process's: it is set back after)."""
+        before = self.dr.thread_count()
+        if self.threads is not None:
+            self.dr.set_thread_count(self.threads)
+        try:
+            return self._trace(city, tx_positions_m, grid, seed)
+        finally:
+            self.dr.set_thread_count(before)
+
+    def _trace(self, city: City, tx_positions_m: np.ndarray, grid: GridSpec, seed: int) -> TraceResult:
         cfg, mi, rt = self.config, self.mi, self.rt
         t_start = time.perf_counter()
         solver_s = 0.0
@@ -287,6 +309,7 @@ class SionnaTracer:
                 "drjit": version("drjit"),
             },
             "variant": mi.variant(),
+            "drjit_threads": int(self.dr.thread_count()),
             "samples_per_run": int(per_run),
         }
         return TraceResult(_to_db(mean), conv, time.perf_counter() - t_start, solver_s, meta)
