@@ -75,21 +75,46 @@ def test_a_cell_behind_a_building_is_attenuated(tracer):
 
 
 def test_the_same_seed_gives_the_same_field(tracer):
+    import drjit as dr
+
     city = generate_city(ProceduralCityConfig(style="midrise", seed=4))
     grid = GridSpec(cell_m=8.0, shape=(25, 25), layer_heights_m=(20.0,))
     tx = np.array([[100.0, 100.0, 30.0]])
     small = replace(tracer.config, samples_per_tx=400_000)
-    t = SionnaTracer(small)
-    a = t.trace(city, tx, grid, seed=5).gain_db
-    b = t.trace(city, tx, grid, seed=5).gain_db
-    c = t.trace(city, tx, grid, seed=6).gain_db
-    assert (np.isfinite(a) == np.isfinite(b)).mean() > 0.99
-    both = np.isfinite(a) & np.isfinite(b)
-    # Sionna's LLVM diffraction is not bit-reproducible (parallel hashing); reflections are
-    same = np.median(np.abs(a[both] - b[both]))
+    threads = dr.thread_count()
+    one = SionnaTracer(small, threads=1)
+    a = one.trace(city, tx, grid, seed=5)
+    assert dr.thread_count() == threads and a.metadata["drjit_threads"] == 1
+    assert np.array_equal(a.gain_db, one.trace(city, tx, grid, seed=5).gain_db)  # bit for bit on one thread
+    # on every core the diffraction step orders its wedges as the threads finish: the same
+    # seed then gives the same field in distribution, reflections and line of sight to 1e-5 dB
+    b = SionnaTracer(small).trace(city, tx, grid, seed=5).gain_db
+    c = one.trace(city, tx, grid, seed=6).gain_db
+    assert (np.isfinite(a.gain_db) == np.isfinite(b)).mean() > 0.99
+    both = np.isfinite(a.gain_db) & np.isfinite(b)
+    same = np.median(np.abs(a.gain_db[both] - b[both]))
     assert same < 0.05
-    both_c = np.isfinite(a) & np.isfinite(c)
-    assert np.median(np.abs(a[both_c] - c[both_c])) > same
+    both_c = np.isfinite(a.gain_db) & np.isfinite(c)
+    assert np.median(np.abs(a.gain_db[both_c] - c[both_c])) > same
+    with pytest.raises(ValueError, match="threads must be at least 1"):
+        SionnaTracer(small, threads=0)
+
+
+def test_bench_radio_times_and_scores_one_call_against_one_per_transmitter(tmp_path, capsys):
+    import json
+
+    from uram_sim.cli import main
+
+    out = tmp_path / "radio.json"
+    argv = ["bench", "radio", "--city", "procedural:residential:0", "--samples", "4e4", "--tx", "3"]
+    assert main([*argv, "--json-out", str(out)]) == 0
+    result = json.loads(out.read_text())
+    assert [r["tx_per_call"] for r in result["rows"]] == [3, 1]
+    for r in result["rows"]:
+        assert 0 < r["solver_seconds"] <= r["scene_seconds"] and r["rms_db_half_median"] > 0
+        assert 0 <= r["no_ray_share"] < 1
+    table = capsys.readouterr().out
+    assert "| half-budget RMS dB (median) | no-ray cells % |" in table and "All 3 transmitters in one call" in table
 
 
 def test_roof_pieces_are_brick_and_walls_concrete(tmp_path):

@@ -751,7 +751,9 @@ def build_parser() -> argparse.ArgumentParser:
     bsim.add_argument("--markdown-out")
     bsim.set_defaults(func=cmd_bench_sim)
 
-    brad = bench.add_parser("radio", help="dataset builder against raw RadioMapSolver calls; 1 vs 25 tx per call")
+    brad = bench.add_parser(
+        "radio", help="dataset builder against raw RadioMapSolver calls; 1 vs 25 tx per call, speed and noise"
+    )
     brad.add_argument("--city", default="procedural:midrise:0", help=SOURCE_HELP)
     brad.add_argument("--samples", type=_positive, default=1e6, help="rays per transmitter")
     brad.add_argument("--tx", type=_count, default=25, help="transmitters")
