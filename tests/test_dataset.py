@@ -85,6 +85,7 @@ def test_build_resumes_and_extends(tmp_path):
     assert after.num_tx == 2 and np.array_equal(after.gain_db[0], before[0])  # extended, not redone
     seed = built[0]["seed"]
     assert after.metadata["seed_by_tx"] == [seed, seed + 1000]  # each part's trace seed, not the last one's
+    assert len(after.metadata["drjit_threads_by_tx"]) == 2
     verify_dataset(folder)
 
 
@@ -99,7 +100,7 @@ def test_on_one_drjit_thread_a_build_is_the_same_bit_for_bit(tmp_path):
         manifest = load_manifest(tmp_path / copy)
         shards.append([load_shard(tmp_path / copy / s["shard"]) for s in manifest["scenes"]])
     for a, b in zip(*shards, strict=True):
-        assert a.metadata["drjit_threads"] == b.metadata["drjit_threads"] == 1
+        assert a.metadata["drjit_threads_by_tx"] == b.metadata["drjit_threads_by_tx"] == [1, 1]
         assert np.array_equal(a.gain_db, b.gain_db) and a.convergence == b.convergence
     with pytest.raises(ValueError, match="drjit_threads must be at least 1, got 0"):
         build_dataset(micro_config(), tmp_path / "c", show_bar=False, drjit_threads=0)

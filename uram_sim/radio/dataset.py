@@ -347,7 +347,14 @@ def build_scene_shard(
     # and the trace's own metadata holds only the latest part's (None: a shard from before)
     earlier = have.metadata.get("seed_by_tx", [None] * done) if have is not None else []
     seeds = [*earlier, *[int(result.metadata["seed"])] * todo]
-    meta = result.metadata | {"city": scene["name"], "source": scene["source"], "seed_by_tx": seeds}
+    earlier = have.metadata.get("drjit_threads_by_tx", [None] * done) if have is not None else []
+    threads = [*earlier, *[result.metadata["drjit_threads"]] * todo]  # the same bit for bit where 1
+    meta = result.metadata | {
+        "city": scene["name"],
+        "source": scene["source"],
+        "seed_by_tx": seeds,
+        "drjit_threads_by_tx": threads,
+    }
     fields = SceneFields(scene["id"], grid, gain, positions, kinds, conv, meta)
     shard = f"fields/{scene['id']}.npz"
     sha = save_shard(fields, root / shard)

@@ -250,8 +250,9 @@ class SionnaTracer:
         """Converged path gain [dB] ``(T, layers, H, W)`` for the transmitters of one scene, on
         the tracer's ``threads`` (Dr.Jit's thread count is the process's: it is set back after)."""
         before = self.dr.thread_count()
-        if self.threads is not None:
-            self.dr.set_thread_count(self.threads)
+        if self.threads is None or self.threads == before:
+            return self._trace(city, tx_positions_m, grid, seed)
+        self.dr.set_thread_count(self.threads)
         try:
             return self._trace(city, tx_positions_m, grid, seed)
         finally:
