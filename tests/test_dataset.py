@@ -111,7 +111,7 @@ def test_local_workers_share_the_cores_among_their_ray_tracers():
     assert threads_per_worker(2, "local", cores=2) == 1
     assert threads_per_worker(3, "local", cores=16) == 5
     assert threads_per_worker(4, "local", cores=2) == 1
-    assert threads_per_worker(4, "ray", cores=2) is None  # Ray's tasks may run on other machines
+    assert threads_per_worker(1, "ray", cores=16) == 1  # Ray reserves one CPU a task
 
 
 def test_an_extension_stays_in_the_splits_built(tmp_path):

@@ -303,9 +303,11 @@ def _tracer(radio: RadioConfig, threads: int | None) -> SionnaTracer:
 
 def threads_per_worker(workers: int, executor: str, cores: int | None = None) -> int | None:
     """Dr.Jit threads for each of ``workers`` local processes: the cores shared among them, so
-    that they do not oversubscribe the machine (``None``, Dr.Jit's every core, for one worker
-    or for Ray, whose tasks may run on other machines)."""
-    if executor != "local" or workers == 1:
+    that they do not oversubscribe the machine (``None``, Dr.Jit's every core, for one worker).
+    A Ray task gets 1: Ray reserves one CPU for each task and runs as many side by side."""
+    if executor == "ray":
+        return 1
+    if workers == 1:
         return None
     if cores is None:
         cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
