@@ -129,6 +129,10 @@ def test_dataset_cli_info_and_verify(capsys):
     assert main(["dataset", "info", "fixture"]) == 0
     out = capsys.readouterr().out
     assert "4 scenes" in out and "eval: 1/1 scenes built" in out
+    assert (
+        "traced at 2.4 GHz, max depth 3, diffraction on, materials concrete_brick, 5 transmitter(s) a solver call"
+        in out
+    )
     assert main(["dataset", "verify", "fixture"]) == 0
     assert main(["dataset", "verify", "no-such-dataset"]) == 2
     assert "no dataset at" in capsys.readouterr().err

@@ -394,6 +394,12 @@ def cmd_dataset_info(args: argparse.Namespace) -> None:
         f"grid {manifest['grid']['shape']} × {manifest['grid']['cell_m']} m, "
         f"layers {manifest['grid']['layer_heights_m']} m"
     )
+    radio = manifest["config"]["radio"]
+    print(
+        f"  traced at {radio['frequency_hz'] / 1e9:g} GHz, max depth {radio['max_depth']}, diffraction "
+        f"{'on' if radio['diffraction'] else 'off'}, materials {radio['materials']}, "
+        f"{radio['tx_per_call']} transmitter(s) a solver call"
+    )
     for split, s in dataset_summary(manifest).items():
         rms = "–" if s["rms_db_half_median"] is None else f"{s['rms_db_half_median']:.2f} dB"
         print(
