@@ -207,9 +207,9 @@ def gp_hyperparameters(model) -> dict[str, float]:
         "lengthscale_x_m": float(ls[0]),
         "lengthscale_y_m": float(ls[1]),
         "lengthscale_z_m": float(ls[2]),
-        "outputscale": float(model.signal.outputscale),
-        "noise": float(model.likelihood.noise),
-        "mean": float(model.mean_module.constant),
+        "outputscale": float(model.signal.outputscale.detach()),
+        "noise": float(model.likelihood.noise.detach()),
+        "mean": float(model.mean_module.constant.detach()),
     }
 
 
