@@ -29,16 +29,15 @@ from uram_sim.recon.registry import register_reconstructor
 
 
 class UNetEnsemble:
-    """The equal mixture of the beliefs of the UNets in ``members`` (a class attribute, set by
-    :func:`register_ensemble`), each seeded from the ensemble's seed."""
+    """The equal mixture of the beliefs of the UNets whose weights are ``members``, member ``k``
+    seeded from ``seed + k``."""
 
     name = "bayes_unet_ensemble"
-    members: tuple[Path, ...] = ()
 
-    def __init__(self, seed: int = 0) -> None:
-        if len(self.members) < 2:
-            raise ValueError(f"an ensemble needs at least two weights files, got {list(self.members)}")
-        self.unets = [BayesUNetReconstructor(path) for path in self.members]
+    def __init__(self, members: list[Path], seed: int = 0) -> None:
+        if len(members) < 2:
+            raise ValueError(f"an ensemble needs at least two weights files, got {[str(p) for p in members]}")
+        self.unets = [BayesUNetReconstructor(path) for path in members]
         self.seed(seed)
 
     def seed(self, seed: int) -> None:
@@ -58,7 +57,10 @@ def register_ensemble(members: list[Path]) -> str:
     missing = [str(p) for p in members if not p.is_file()]
     if missing:
         raise SystemExit(f"--members: no file {', '.join(missing)}; see this script's docstring for the weights")
-    ensemble = type("UNetEnsembleOfMembers", (UNetEnsemble,), {"members": tuple(members)})
+
+    def ensemble(seed: int = 0) -> UNetEnsemble:
+        return UNetEnsemble(members, seed)
+
     register_reconstructor(UNetEnsemble.name)(ensemble)
     return UNetEnsemble.name
 

@@ -134,7 +134,7 @@ def test_dataset_build_sets_the_transmitters_per_call_of_a_new_dataset_only(tmp_
     capsys.readouterr()
     assert main([*argv, "--tx-per-call", "5"]) == 2
     err = capsys.readouterr().err
-    assert "was planned to trace 1 transmitter(s) per solver call" in err and "--tx-per-call 5" in err
+    assert "was planned with 1 transmitter(s) per solver call" in err and "--tx-per-call 5" in err
     assert main([*argv, "--tx-per-call", "1", "--max-scenes", "1"]) == 0  # the same value goes on
     assert sum(1 for s in load_manifest(folder)["scenes"] if s.get("sha256")) == 2
 

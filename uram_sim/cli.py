@@ -342,20 +342,24 @@ def cmd_dataset_build(args: argparse.Namespace) -> None:
                 "layout under another --name or --out-dir"
             )
         rays = {s["samples_per_tx"] for s in manifest["scenes"]}
-        if args.samples and rays != {int(args.samples)}:
-            raise UsageError(
-                f"{existing.parent} was planned with {sorted(rays)} rays per transmitter; a build "
-                f"cannot change that (--samples {args.samples:g}). Build a new dataset with --name "
-                "or --out-dir, or leave --samples out to continue this one"
-            )
+        # what a built dataset's fields were traced with: another value would trace them two ways
+        for flag, given, same, planned_as in (
+            ("--samples", args.samples, rays == {int(args.samples or 0)}, f"{sorted(rays)} rays per transmitter"),
+            (
+                "--tx-per-call",
+                args.tx_per_call,
+                args.tx_per_call == planned.radio.tx_per_call,
+                f"{planned.radio.tx_per_call} transmitter(s) per solver call",
+            ),
+        ):
+            if given is not None and not same:
+                raise UsageError(
+                    f"{existing.parent} was planned with {planned_as}; a build cannot change that ({flag} "
+                    f"{given:g}). Build a new dataset with --name or --out-dir, or leave {flag} out to continue "
+                    "this one"
+                )
         cfg = planned
     if args.tx_per_call is not None:
-        if existing.is_file() and args.tx_per_call != cfg.radio.tx_per_call:
-            raise UsageError(
-                f"{existing.parent} was planned to trace {cfg.radio.tx_per_call} transmitter(s) per solver call; "
-                f"a build cannot change that (--tx-per-call {args.tx_per_call}): its fields would be traced two "
-                "ways. Build a new dataset with --name or --out-dir, or leave --tx-per-call out to continue this one"
-            )
         cfg = replace(cfg, radio=replace(cfg.radio, tx_per_call=args.tx_per_call))
     if args.tx_per_scene is not None or args.samples is not None:
         quality = {

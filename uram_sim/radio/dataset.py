@@ -345,17 +345,18 @@ def build_scene_shard(
         if have is None
         else {k: have.convergence.get(k, []) + v for k, v in result.convergence.items()}
     )
-    # the trace's seed per transmitter: an extended shard's parts were traced with other seeds,
-    # and the trace's own metadata holds only the latest part's (None: a shard from before)
-    earlier = have.metadata.get("seed_by_tx", [None] * done) if have is not None else []
-    seeds = [*earlier, *[int(result.metadata["seed"])] * todo]
-    earlier = have.metadata.get("drjit_threads_by_tx", [None] * done) if have is not None else []
-    threads = [*earlier, *[result.metadata["drjit_threads"]] * todo]  # the same bit for bit where 1
+
+    def by_tx(key: str, value: Any) -> list[Any]:
+        # an extended shard's parts were traced apart, and the trace's own metadata holds only
+        # the latest part's value (None for a part from before the key was recorded)
+        earlier = have.metadata.get(f"{key}_by_tx", [None] * done) if have is not None else []
+        return [*earlier, *[value] * todo]
+
     meta = result.metadata | {
         "city": scene["name"],
         "source": scene["source"],
-        "seed_by_tx": seeds,
-        "drjit_threads_by_tx": threads,
+        "seed_by_tx": by_tx("seed", int(result.metadata["seed"])),
+        "drjit_threads_by_tx": by_tx("drjit_threads", result.metadata["drjit_threads"]),  # bit for bit where 1
     }
     fields = SceneFields(scene["id"], grid, gain, positions, kinds, conv, meta)
     shard = f"fields/{scene['id']}.npz"
