@@ -240,3 +240,21 @@ def test_radio_experiments_script_traces_every_variant_of_the_dataset_card(tmp_p
     with pytest.raises(SystemExit):
         run_script("radio_experiments", "--dataset", "fixture", "--variants", "alone,bogus")
     assert "--variants bogus: no such variant; choose from concrete, diffuse, alone" in capsys.readouterr().err
+
+
+def test_radio_reproducibility_script_traces_one_seed_twice_and_times_the_thread_counts(tmp_path, run_script):
+    out = tmp_path / "reproducibility.md"
+    argv = ("--dataset", "fixture", "--scene", "s000", "--tx", "1", "--samples", "2e4", "--busy", "1")
+    run_script("radio_reproducibility", *argv, "--timing-scenes", "s001", "--timing-samples", "2e4", "--out", str(out))
+    rows = [line.strip("| ").split(" | ") for line in out.read_text().splitlines() if line.startswith("| ")]
+    same_seed = {(r[0], r[1], r[2]): r for r in rows if len(r) == 5 and r[0] != "Dr.Jit threads"}
+    assert set(same_seed) == {
+        ("every core", "on", "0"),
+        ("1", "on", "0"),
+        ("every core", "off", "0"),
+        ("every core", "on", "1"),
+        ("1", "on", "1"),
+    }
+    assert same_seed["1", "on", "0"][3:] == same_seed["1", "on", "1"][3:] == ["0", "0"]  # one thread: bit for bit
+    seconds = [float(r[1]) for r in rows if len(r) == 2 and r[0] != "how"]
+    assert len(seconds) == 3 and all(s > 0 for s in seconds)

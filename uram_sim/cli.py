@@ -840,7 +840,7 @@ def build_parser() -> argparse.ArgumentParser:
         type=_count,
         help="threads each worker's ray tracer runs on (default: the cores shared among local workers, all for "
         "one, 1 for a Ray task, which Ray gives one CPU). 1 builds every field the same bit for bit from the plan; "
-        "--workers 2 on 2 cores gives 1 and is also the fastest",
+        "--workers 2 on 2 cores gives 1, at about the speed of one worker on both",
     )
     dbuild.add_argument("--executor", choices=("local", "ray"), default="local")
     dbuild.add_argument("--splits", default="train,rl,eval", help="which splits to build now")

@@ -417,7 +417,7 @@ def build_dataset(
         drjit_threads: Dr.Jit threads each worker traces on (default:
             :func:`threads_per_worker`). 1 makes every field the same bit for bit when built
             again from the plan (see :class:`SionnaTracer`); with as many local workers as
-            cores it costs nothing.
+            cores it costs about nothing (``scripts/radio_reproducibility.py``).
 
     Returns:
         The manifest.

@@ -186,10 +186,10 @@ class SionnaTracer:
             as Dr.Jit is set, by default every core). On one thread a trace is the same bit for
             bit from its seed (on one machine and software); on more, the solver's parallel
             atomic writes order the wedges it found for diffraction as the threads happen to
-            finish, so the same seed samples other diffraction points (on a uram-150 scene, 5
-            transmitters at 1e6 rays: 199 cells reached in one trace and not the other, up to
-            49 dB apart where both were reached; without diffraction, 1e-5 dB apart, the order
-            of atomic additions).
+            run, so the same seed may sample other diffraction points (on a uram-150 scene, 5
+            transmitters at 1e6 rays: 0 to 199 cells reached in one trace and not the other,
+            up to 55 dB apart where both were reached; without diffraction, 1e-5 dB apart, the
+            order of atomic additions; ``scripts/radio_reproducibility.py``).
     """
 
     def __init__(self, config: RadioConfig | None = None, threads: int | None = None) -> None:
