@@ -216,7 +216,12 @@ def write_summary(out: Path, picked: list[int], trace_as: str, max_maps: int, be
             f"{float(r['flip_sq_share']):.0%} | {float(r['seconds']):.0f} |"
         )
     if bench_rows:
-        lines += noise_removed(bench_rows, {int(r["field"]): float(r["sigma"]) for r in rows})
+        lines += noise_removed(
+            bench_rows,
+            {int(r["field"]): float(r["sigma"]) for r in rows},
+            {int(r["field"]): float(r["rmse_pair"]) for r in rows},
+            trace_as,
+        )
     atomic_write_text(out / "summary.md", "\n".join(lines) + "\n")
     atomic_write_text(
         out / "summary.json",
@@ -226,9 +231,17 @@ def write_summary(out: Path, picked: list[int], trace_as: str, max_maps: int, be
     print(f"σ = {per_field:.4f} over {len(rows)} fields; {out / 'summary.md'}")
 
 
-def noise_removed(bench_rows: str, sigma: dict[int, float]) -> list[str]:
+def noise_removed(
+    bench_rows: str, sigma: dict[int, float], rmse_pair: dict[int, float] | None = None, trace_as: str = "alone"
+) -> list[str]:
     """Markdown lines: each reconstructor's mean RMSE per benchmark setting over the traced
-    fields, as scored and with each field's σ² taken out of its squared error."""
+    fields, as scored and with each field's σ² taken out of its squared error.
+
+    With ``rmse_pair`` (each field's RMSE between the stored truth and the second trace), also
+    the second trace scored as a reconstructor would be: the ray tracer itself, told the
+    transmitter's position and the whole city, against the plain GP and the issue's bar of
+    0.6 × the GP on the same fields, per mask the rows score the GP on with the whole height map
+    (the tracer sees the whole city whatever a setting shows the reconstructors)."""
     groups: dict[tuple[str, str, str, str], dict[int, float]] = {}
     with Path(bench_rows).open(encoding="utf-8") as f:
         scored = list(csv.DictReader(f))
@@ -249,6 +262,26 @@ def noise_removed(bench_rows: str, sigma: dict[int, float]) -> list[str]:
         lines.append(
             f"| {mask} | {float(amount):g} | {float(geometry):.0%} | {rec} | {len(e)} | {e.mean():.4f} | "
             f"{np.sqrt(np.maximum(e**2 - s2, 0)).mean():.4f} |"
+        )
+    gp_settings = {k[:2]: v for k, v in sorted(groups.items()) if k[3] == "gp" and float(k[2]) == 1.0}
+    if rmse_pair is None or not gp_settings:
+        return lines
+    how = "alone" if trace_as == "alone" else "as the build traced it"
+    lines += [
+        "\n## The ray tracer told the transmitter, scored as a reconstructor\n",
+        f"The second trace ({how}, the dataset's ray budget, another seed) is what a reconstructor "
+        "that knew the transmitter's position and the whole city, and ran the dataset's own tracer, "
+        "would predict. Its RMSE against the stored truth is each field's RMSE(stored, again); the "
+        "mean over the same fields as the GP's:\n",
+        "| mask | amount | fields | GP (whole height map) | 0.6 × GP (the issue's bar) | tracer | tracer ÷ GP |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for (mask, amount), by_field in gp_settings.items():
+        gp = np.mean(list(by_field.values()))
+        tracer = np.mean([rmse_pair[i] for i in by_field])
+        lines.append(
+            f"| {mask} | {float(amount):g} | {len(by_field)} | {gp:.4f} | {0.6 * gp:.4f} | "
+            f"{tracer:.4f} | {tracer / gp:.2f} |"
         )
     return lines
 

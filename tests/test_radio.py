@@ -328,5 +328,9 @@ def test_truth_noise_script_takes_each_fields_noise_out_of_a_benchmark_rmse(tmp_
     )
     lines = module.noise_removed(str(rows), {3: 0.03, 7: 0.06})  # field 9 was not traced
     assert lines[-1] == "| iid | 0.02 | 100% | gp | 2 | 0.0750 | 0.0600 |"  # √(0.05² − 0.03²) = 0.04, 0.08
+    # The second trace scored as a reconstructor, against the GP on the same two fields.
+    lines = module.noise_removed(str(rows), {3: 0.03, 7: 0.06}, {3: 0.03 * 2**0.5, 7: 0.06 * 2**0.5})
+    tracer = (0.03 + 0.06) / 2 * 2**0.5
+    assert lines[-1] == f"| iid | 0.02 | 2 | 0.0750 | 0.0450 | {tracer:.4f} | {tracer / 0.075:.2f} |"
     with pytest.raises(ValueError, match="scores none of the traced fields"):
         module.noise_removed(str(rows), {1: 0.01})
