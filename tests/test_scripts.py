@@ -258,3 +258,47 @@ def test_radio_reproducibility_script_traces_one_seed_twice_and_times_the_thread
     assert same_seed["1", "on", "0"][3:] == same_seed["1", "on", "1"][3:] == ["0", "0"]  # one thread: bit for bit
     seconds = [float(r[1]) for r in rows if len(r) == 2 and r[0] != "how"]
     assert len(seconds) == 3 and all(s > 0 for s in seconds)
+
+
+def test_traced_prior_script_rebuilds_the_city_the_height_map_shows():
+    from uram_sim.city.cuboids import cuboid_city
+    from uram_sim.city.grid import GridSpec
+    from uram_sim.city.model import City
+    from uram_sim.city.raster import rasterize_city
+
+    script = load_script("recon_traced_prior")
+    height = np.zeros((6, 7))
+    height[1:3, 1:5] = 12.0  # one rectangle
+    height[3, 1:3] = 12.0  # the same height below part of it: an L, two rectangles
+    height[4:6, 5:7] = 30.0
+    height[5, 0] = 7.5
+    rects = script.height_map_rectangles(height)
+    tiled = np.zeros_like(height)
+    for r0, c0, r1, c1, h in rects:
+        assert (tiled[r0:r1, c0:c1] == 0).all() and (height[r0:r1, c0:c1] == h).all()  # disjoint, one height each
+        tiled[r0:r1, c0:c1] = h
+    assert (tiled == height).all() and len(rects) == 4
+    grid = GridSpec(origin_m=(100.0, 50.0), cell_m=4.0, shape=(6, 7), layer_heights_m=(10.0,))
+    observed = np.ones(height.shape, bool)
+    observed[5, 0] = False  # an unseen roof is not in the city
+    like = City("c", (100.0, 50.0, 128.0, 74.0), ())
+    city = script.city_from_height_map(height, observed, grid, like)
+    assert city.extent_m == like.extent_m and len(city.buildings) == 3
+    back = rasterize_city(cuboid_city(city).boxes, grid).height_m  # the boxes the tracer meshes
+    assert np.array_equal(back, np.where(observed, height, 0))
+
+
+def test_traced_prior_script_traces_the_located_and_true_transmitters(fixture_unet, tmp_path, run_script):
+    argv = ("--dataset", "fixture", "--max-maps", "1", "--rays", "2e4", "--refine-m", "4", "--refine-rays", "1e4")
+    run_script("recon_traced_prior", *argv, "--unet", f"bayes_unet@{fixture_unet}", "--out-dir", str(tmp_path))
+    rows = _rows(tmp_path / "rows.csv")
+    by = {r["predictor"]: r for r in rows}
+    assert set(by) == {"gp", f"bayes_unet@{fixture_unet}"} | {
+        f"tracer[{p}]{s}" for p in ("located", "true") for s in ("", "+affine", "+gp")
+    }
+    assert all(0 < float(r["rmse"]) < 1 for r in rows)
+    assert float(by["tracer[true]"]["tx_error_m"]) == 0 and float(by["tracer[located]"]["tx_error_m"]) >= 0
+    summary = (tmp_path / "summary.md").read_text()
+    assert "| tracer[located]+gp | 1 |" in summary and "the city the height map shows" in summary
+    run_script("recon_traced_prior", *argv, "--unet", f"bayes_unet@{fixture_unet}", "--out-dir", str(tmp_path))
+    assert _rows(tmp_path / "rows.csv") == rows  # the field already scored is not traced again

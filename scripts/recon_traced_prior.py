@@ -1,0 +1,381 @@
+"""What a ray-traced prior from the transmitter the samples point to would score.
+
+The second trace of a field, from its true transmitter through the scene's own city, scores
+0.43 × the plain GP at 2 % i.i.d. (``scripts/truth_noise_floor.py``, session 38): physics
+that knows the transmitter and the buildings beats the issue's bar (0.6 × the GP) by far,
+where a UNet given the true position as free-space inputs reached 0.96 × (session 11). An
+observation holds neither. This diagnostic takes the offline benchmark's observations
+(``uram-sim bench recon --max-maps N --iid 0.02 --geometry 1`` observes the same cells with the
+same noise), locates the transmitter from the samples with the free-space prior's search
+(``uram_sim.recon.free_space.locate_transmitter``), refines the position by a pattern search
+that traces candidates and keeps the one whose trace fits the samples best, and traces the
+field from there with the dataset's own Sionna RT settings, through one of two cities:
+
+- ``--city height-map`` (the default): what the observation shows, a box on each rectangle of
+  observed 4 m cells of one roof height; cells inside those boxes, which no ray reaches, take
+  the nearest outside cell's value;
+- ``--city true``: the scene's own city, which no observation holds (an upper bound).
+
+It scores, per position (``located``, and ``true`` for the bound):
+
+- ``tracer[P]``: the trace itself as the mean;
+- ``tracer[P]+affine``: ``a + b·trace`` fitted to the samples by least squares;
+- ``tracer[P]+gp``: the affine trace plus a GP fitted by likelihood (``gp_ml``, as session 13
+  kriged the UNet's residuals) to the samples' residuals, so the samples correct the trace
+  around them;
+
+beside the plain GP and the shipped UNet on the same observations. Writes ``rows.csv`` (one row
+per field and predictor: RMSE, per-layer RMSE, the position error, seconds), one field's rows
+at a time so that an interrupted run continues, and ``summary.md`` (mean over fields, the
+ratio to the GP and the paired difference to it), atomically. On more than one Dr.Jit thread
+the traces are not bit-reproducible (``docs/bench/radio-reproducibility/``), so a rerun moves
+the figures a little; ``--drjit-threads 1`` makes it reproducible at half the speed on 2 cores.
+Nothing here ships: a located, refined trace costs 30–40 s, where a belief update has 20 ms.
+
+    .venv/bin/python scripts/recon_traced_prior.py --max-maps 12 --out-dir docs/bench/recon-traced-prior/height-map-city
+    .venv/bin/python scripts/recon_traced_prior.py --max-maps 12 --city true \\
+        --out-dir docs/bench/recon-traced-prior/scene-city
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import time
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from scipy.ndimage import distance_transform_edt
+from shapely.geometry import box as square
+
+from uram_sim.bench.recon_offline import OfflineBenchConfig, belief_metrics, benchmark_fields, observe_field
+from uram_sim.city.cityfile import load_city
+from uram_sim.city.model import Building, City
+from uram_sim.fileio import atomic_write_text
+from uram_sim.radio.dataset import dataset_dir, load_manifest
+from uram_sim.radio.field import normalize_gain_db
+from uram_sim.radio.sionna_backend import RadioConfig, SionnaTracer
+from uram_sim.recon.belief import Observation
+from uram_sim.recon.free_space import FreeSpaceConfig, locate_transmitter
+from uram_sim.recon.registry import make_reconstructor
+from uram_sim.recon.train import free_space_for_dataset, load_maps
+
+SETTING = ("iid", 0.02, 1.0)  # the issue's headline: 2 % i.i.d., full geometry
+CITY_WORDS = {"height-map": "the city the height map shows", "true": "the scene's own city"}
+SEED_OFFSET = 2_000_003  # far from the build's seeds and from truth_noise_floor's
+
+
+def columns(layers: int) -> list[str]:
+    return [
+        "map",
+        "scene",
+        "tx",
+        "split",
+        "predictor",
+        "rmse",
+        *(f"rmse_layer{k}" for k in range(layers)),
+        "tx_error_m",
+        "s",
+    ]
+
+
+def field_sources(manifest: dict, scene_ids: list[str]) -> list[tuple[dict, int]]:
+    """(scene, transmitter) of each loaded map, from the maps' scene ids: a scene's maps are
+    its transmitters in order (:func:`~uram_sim.recon.train.load_maps`)."""
+    scenes = {s["id"]: s for s in manifest["scenes"]}
+    seen: dict[str, int] = {}
+    out = []
+    for sid in scene_ids:
+        out.append((scenes[sid], seen.get(sid, 0)))
+        seen[sid] = seen.get(sid, 0) + 1
+    return out
+
+
+def height_map_rectangles(height_m: np.ndarray) -> list[tuple[int, int, int, int, float]]:
+    """``(row0, col0, row1, col1, height)`` rectangles (ends exclusive) that tile the cells of
+    ``height_m`` above 0, each of one height: runs along a row, merged with the same run in the
+    rows after."""
+    open_runs: dict[tuple[int, int, float], int] = {}  # (col0, col1, height) -> first row
+    out = []
+    rows, _ = height_m.shape
+    for r in range(rows + 1):
+        runs = set()
+        if r < rows:
+            line = height_m[r]
+            c = 0
+            while c < len(line):
+                if line[c] > 0:
+                    e = c
+                    while e + 1 < len(line) and line[e + 1] == line[c]:
+                        e += 1
+                    runs.add((c, e + 1, float(line[c])))
+                    c = e + 1
+                else:
+                    c += 1
+        for run in list(open_runs):
+            if run not in runs:
+                out.append((open_runs.pop(run), run[0], r, run[1], run[2]))
+        for run in runs:
+            open_runs.setdefault(run, r)
+    return out
+
+
+def city_from_height_map(height_m: np.ndarray, observed: np.ndarray, grid: Any, like: City) -> City:
+    """The city an observation shows: a box on each rectangle of observed cells of one roof
+    height, in the grid's frame, with ``like``'s name and extent. Rectangles, because the
+    tracer meshes each building as its cuboid approximation (at most four boxes), which would
+    blur a merged footprint."""
+    x0, y0 = grid.origin_m
+    c = grid.cell_m
+    shown = np.where(observed, height_m, 0.0)
+    buildings = [
+        Building(f"h{k}", square(x0 + c0 * c, y0 + r0 * c, x0 + c1 * c, y0 + r1 * c), h)
+        for k, (r0, c0, r1, c1, h) in enumerate(height_map_rectangles(shown))
+    ]
+    return like.with_buildings(buildings, source=f"height map of {like.name}")
+
+
+def fill_inside_buildings(prior: np.ndarray, height_m: np.ndarray, layer_heights_m: tuple[float, ...]) -> np.ndarray:
+    """``prior`` ``(L, H, W)`` with each layer's cells inside a building of the height map (the
+    height above the layer) set to the nearest cell's outside: a 4 m cell is a building cell
+    when a footprint covers half of it, so a few per cent of the valid cells low down are inside
+    the height map's city, and no ray reaches them there."""
+    out = prior.copy()
+    for k, z in enumerate(layer_heights_m):
+        inside = height_m > z
+        if inside.any() and not inside.all():
+            _, (rows, cols) = distance_transform_edt(inside, return_indices=True)
+            out[k] = prior[k][rows, cols]
+    return out
+
+
+def affine_sse(gains_db: np.ndarray, obs: Observation) -> np.ndarray:
+    """Per trace ``(T, L, H, W)`` [dB], the squared residual of its best affine fit to the samples."""
+    seen = obs.radio_observed
+    y = obs.radio[seen]
+    out = []
+    for g in gains_db:
+        x = normalize_gain_db(g)[seen]
+        design = np.stack([np.ones_like(x), x], axis=1)
+        _, residual, *_ = np.linalg.lstsq(design, y, rcond=None)
+        out.append(float(residual[0]) if residual.size else float(np.sum((y - y.mean()) ** 2)))
+    return np.array(out)
+
+
+def refine_position(
+    tracer: SionnaTracer,
+    city: City,
+    start_m: np.ndarray,
+    obs: Observation,
+    origin: np.ndarray,
+    seed: int,
+    steps_m: tuple[float, ...],
+) -> np.ndarray:
+    """From ``start_m`` (map frame), a pattern search: each round traces the 3 × 3 × 3
+    positions ``step`` apart horizontally (half that vertically) around the best so far in one
+    call, and keeps the one whose trace an affine map fits to the samples best."""
+    best = np.asarray(start_m, float)
+    heights = obs.height_m
+    cell = obs.grid.cell_m
+    rows, cols = heights.shape
+    for r, step in enumerate(steps_m):
+        unit = np.array(np.meshgrid([-1, 0, 1], [-1, 0, 1], [-1, 0, 1], indexing="ij")).reshape(3, -1).T
+        cands = best + unit * np.array([step, step, step / 2])
+        i = np.clip((cands[:, 1] // cell).astype(int), 0, rows - 1)
+        j = np.clip((cands[:, 0] // cell).astype(int), 0, cols - 1)
+        cands = cands[(cands[:, 2] > 1.5) & (cands[:, 2] > heights[i, j] + 0.5)]
+        gains = tracer.trace(city, cands + origin, obs.grid, seed=seed + r).gain_db
+        best = cands[int(np.argmin(affine_sse(gains, obs)))]
+    return best
+
+
+def affine_to_samples(prior: np.ndarray, obs: Observation) -> tuple[np.ndarray, float, float]:
+    """``a + b·prior`` fitted to the observed cells by least squares, and ``(a, b)``."""
+    seen = obs.radio_observed
+    x, y = prior[seen], obs.radio[seen]
+    design = np.stack([np.ones_like(x), x], axis=1)
+    (a, b), *_ = np.linalg.lstsq(design, y, rcond=None)
+    return a + b * prior, float(a), float(b)
+
+
+def kriged(prior: np.ndarray, obs: Observation, residual_gp: Any) -> np.ndarray:
+    """``prior`` plus a GP's mean fitted to the samples' residuals to it."""
+    seen = obs.radio_observed
+    residuals = replace(obs, radio=np.where(seen, obs.radio - prior, 0).astype(np.float32))
+    return prior + residual_gp.reconstruct(residuals).mean
+
+
+def scores(mean: np.ndarray, truth: np.ndarray, valid: np.ndarray) -> dict[str, float]:
+    m = belief_metrics(mean, np.ones_like(mean), truth, valid)
+    return {k: m[k] for k in ("rmse", *(f"rmse_layer{k}" for k in range(len(truth))))}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--dataset", default="uram-150")
+    p.add_argument(
+        "--max-maps", type=int, default=12, help="test fields, spread as `bench recon --max-maps` picks them"
+    )
+    p.add_argument("--rays", type=float, default=1e6, help="rays per trace (the dataset's own: 1e7 rl, 4e7 eval)")
+    p.add_argument("--positions", default="located,true", help="comma-separated: located, true")
+    p.add_argument(
+        "--city",
+        choices=("height-map", "true"),
+        default="height-map",
+        help="trace through the city the observed height map shows (boxes on its cells), or the scene's own",
+    )
+    p.add_argument(
+        "--refine-m",
+        default="8,4,2",
+        help="steps [m] of the trace-based pattern search after the located position ('' for none)",
+    )
+    p.add_argument("--refine-rays", type=float, default=2e5, help="rays per candidate of the pattern search")
+    p.add_argument("--unet", default="bayes_unet", help="the UNet to score beside the GP (a reconstructor spec)")
+    p.add_argument("--drjit-threads", type=int, help="Dr.Jit threads for the traces (default: every core)")
+    p.add_argument("--out-dir", required=True)
+    args = p.parse_args(argv)
+    positions = [v for v in args.positions.split(",") if v]
+    if not positions or set(positions) - {"located", "true"}:
+        p.error(f"--positions {args.positions!r}: give located, true or both")
+    torch.manual_seed(0)
+
+    folder = dataset_dir(args.dataset)
+    manifest = load_manifest(folder)
+    maps, grid = load_maps(args.dataset, splits=("rl", "eval"))
+    index = field_sources(manifest, maps.scene)
+    bench = OfflineBenchConfig(dataset=args.dataset, max_maps=args.max_maps)
+    free_space = free_space_for_dataset(FreeSpaceConfig(), args.dataset, grid)
+    radio = replace(RadioConfig(**manifest["config"]["radio"]), samples_per_tx=int(args.rays), runs=1)
+    tracer = SionnaTracer(radio, threads=args.drjit_threads)
+    steps_m = tuple(float(v) for v in args.refine_m.split(",") if v)
+    searcher = SionnaTracer(
+        replace(radio, samples_per_tx=int(args.refine_rays), tx_per_call=27), threads=args.drjit_threads
+    )
+    compared = {name: make_reconstructor(name) for name in ("gp", args.unet)}
+    residual_gp = make_reconstructor("gp_ml")
+    header = columns(len(grid.layer_heights_m))
+    origin = np.array([*grid.origin_m, 0.0])
+
+    out = Path(args.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    table = out / "rows.csv"
+    if table.is_file() and next(csv.reader(table.open())) != header:
+        raise ValueError(f"{table} has other columns than this script writes; give another --out-dir")
+    done = {int(r["map"]) for r in csv.DictReader(table.open())} if table.is_file() else set()
+    if not table.is_file():
+        with table.open("w", newline="") as f:
+            csv.writer(f).writerow(header)
+    picked = benchmark_fields(len(maps.target), args.max_maps)
+    for n, i in enumerate(picked, start=1):
+        if i in done:
+            continue
+        scene, t = index[i]
+        truth, valid = maps.target[i], maps.valid[i]
+        obs, _ = observe_field(maps, grid, i, SETTING, bench)
+        city = load_city(folder / scene["city"])
+        if args.city == "height-map":
+            city = city_from_height_map(obs.height_m, obs.height_observed, grid, city)
+        base = {"map": i, "scene": scene["id"], "tx": t, "split": scene["split"]}
+        rows = []
+        for name, rec in compared.items():
+            t0 = time.perf_counter()
+            mean = rec.reconstruct(obs).mean
+            rows.append(
+                base
+                | {"predictor": name, **scores(mean, truth, valid), "tx_error_m": "", "s": time.perf_counter() - t0}
+            )
+        for mode in positions:
+            t0 = time.perf_counter()
+            if mode == "true":
+                tx = maps.transmitter_m[i]
+            else:
+                radio_t, mask_t = (torch.from_numpy(np.asarray(a)) for a in (obs.radio, obs.radio_observed))
+                tx = locate_transmitter(radio_t, mask_t, torch.from_numpy(obs.height_m), free_space).numpy()
+                if steps_m:
+                    tx = refine_position(
+                        searcher, city, tx, obs, origin, scene["seed"] + SEED_OFFSET + 100 * t, steps_m
+                    )
+            error_m = float(np.linalg.norm(tx - maps.transmitter_m[i]))
+            gain_db = tracer.trace(city, (tx + origin)[None], grid, seed=scene["seed"] + SEED_OFFSET + t).gain_db[0]
+            trace_s = time.perf_counter() - t0
+            prior = normalize_gain_db(gain_db).astype(np.float32)
+            if args.city == "height-map":
+                prior = fill_inside_buildings(prior, obs.height_m, grid.layer_heights_m)
+            affine, _, _ = affine_to_samples(prior, obs)
+            t1 = time.perf_counter()
+            with_gp = kriged(affine, obs, residual_gp)
+            gp_s = time.perf_counter() - t1
+            for suffix, mean, s in (
+                ("", prior, trace_s),
+                ("+affine", affine, trace_s),
+                ("+gp", with_gp, trace_s + gp_s),
+            ):
+                rows.append(
+                    base
+                    | {
+                        "predictor": f"tracer[{mode}]{suffix}",
+                        **scores(mean, truth, valid),
+                        "tx_error_m": error_m,
+                        "s": s,
+                    }
+                )
+        with table.open("a", newline="") as f:  # one field's rows at a time: a crash loses at most that field
+            csv.DictWriter(f, header).writerows(rows)
+        by = {r["predictor"]: r["rmse"] for r in rows}
+        off = {r["predictor"]: r["tx_error_m"] for r in rows}
+        print(
+            f"[{n}/{len(picked)}] field {i} ({scene['id']} tx {t}): GP {by['gp']:.4f}, "
+            + ", ".join(f"{k} {v:.4f}" for k, v in by.items() if k.startswith("tracer"))
+            + (f" (located {off['tracer[located]']:.1f} m off)" if "located" in positions else ""),
+            flush=True,
+        )
+    search = (
+        f"refined by a trace-based pattern search of steps {args.refine_m} m at {args.refine_rays:.0e} rays a candidate"
+        if steps_m
+        else "as the free-space search gave it"
+    )
+    how = f"traced through {CITY_WORDS[args.city]} at {args.rays:.0e} rays; the located position {search}"
+    write_summary(out, picked, how, grid.layer_heights_m)
+    return 0
+
+
+def write_summary(out: Path, picked: list[int], how: str, layer_heights_m: tuple[float, ...]) -> None:
+    rows = [r for r in csv.DictReader((out / "rows.csv").open()) if int(r["map"]) in picked]
+    by: dict[str, dict[int, dict[str, str]]] = {}
+    for r in rows:
+        by.setdefault(r["predictor"], {})[int(r["map"])] = r
+    gp = by["gp"]
+    lines = [
+        "# A ray-traced prior from the located transmitter (2 % i.i.d., full geometry)\n",
+        f"{len(gp)} test fields, the offline benchmark's observations (`scripts/recon_traced_prior.py`), {how}. "
+        "Mean over fields; the paired difference to the GP is mean ± 95 % CI (1.96 standard errors).\n",
+        "| predictor | fields | RMSE | ÷ GP | paired − GP | "
+        + " / ".join(f"{h:g}" for h in layer_heights_m)
+        + " m | position error m (median) | s |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    gp_mean = np.mean([float(r["rmse"]) for r in gp.values()])
+    for name, fields in by.items():
+        common = sorted(set(fields) & set(gp))
+        e = np.array([float(fields[m]["rmse"]) for m in common])
+        d = e - np.array([float(gp[m]["rmse"]) for m in common])
+        ci = 1.96 * d.std(ddof=1) / np.sqrt(len(d)) if len(d) > 1 else float("nan")
+        layers = " / ".join(
+            f"{np.mean([float(fields[m][f'rmse_layer{k}']) for m in common]):.4f}" for k in range(len(layer_heights_m))
+        )
+        errors = [float(fields[m]["tx_error_m"]) for m in common if fields[m]["tx_error_m"]]
+        where = f"{np.median(errors):.1f}" if errors else "–"
+        seconds = np.mean([float(fields[m]["s"]) for m in common])
+        lines.append(
+            f"| {name} | {len(common)} | {e.mean():.4f} | {e.mean() / gp_mean:.2f} | {d.mean():+.4f} ± {ci:.4f} | "
+            f"{layers} | {where} | {seconds:.2f} |"
+        )
+    atomic_write_text(out / "summary.md", "\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
