@@ -240,6 +240,12 @@ def main(argv: list[str] | None = None) -> int:
     positions = [v for v in args.positions.split(",") if v]
     if not positions or set(positions) - {"located", "true"}:
         p.error(f"--positions {args.positions!r}: give located, true or both")
+    try:
+        steps_m = tuple(float(v) for v in args.refine_m.split(",") if v)
+    except ValueError:
+        p.error(f"--refine-m {args.refine_m!r}: give steps in metres separated by commas (8,4,2), or '' for none")
+    if any(step <= 0 for step in steps_m):
+        p.error(f"--refine-m {args.refine_m!r}: every step must be above 0 m")
     torch.manual_seed(0)
 
     folder = dataset_dir(args.dataset)
@@ -250,7 +256,6 @@ def main(argv: list[str] | None = None) -> int:
     free_space = free_space_for_dataset(FreeSpaceConfig(), args.dataset, grid)
     radio = replace(RadioConfig(**manifest["config"]["radio"]), samples_per_tx=int(args.rays), runs=1)
     tracer = SionnaTracer(radio, threads=args.drjit_threads)
-    steps_m = tuple(float(v) for v in args.refine_m.split(",") if v)
     searcher = SionnaTracer(
         replace(radio, samples_per_tx=int(args.refine_rays), tx_per_call=27), threads=args.drjit_threads
     )

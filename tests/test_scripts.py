@@ -288,7 +288,7 @@ def test_traced_prior_script_rebuilds_the_city_the_height_map_shows():
     assert np.array_equal(back, np.where(observed, height, 0))
 
 
-def test_traced_prior_script_traces_the_located_and_true_transmitters(fixture_unet, tmp_path, run_script):
+def test_traced_prior_script_traces_the_located_and_true_transmitters(fixture_unet, tmp_path, run_script, capsys):
     argv = ("--dataset", "fixture", "--max-maps", "1", "--rays", "2e4", "--refine-m", "4", "--refine-rays", "1e4")
     run_script("recon_traced_prior", *argv, "--unet", f"bayes_unet@{fixture_unet}", "--out-dir", str(tmp_path))
     rows = _rows(tmp_path / "rows.csv")
@@ -302,3 +302,6 @@ def test_traced_prior_script_traces_the_located_and_true_transmitters(fixture_un
     assert "| tracer[located]+gp | 1 |" in summary and "the city the height map shows" in summary
     run_script("recon_traced_prior", *argv, "--unet", f"bayes_unet@{fixture_unet}", "--out-dir", str(tmp_path))
     assert _rows(tmp_path / "rows.csv") == rows  # the field already scored is not traced again
+    with pytest.raises(SystemExit):
+        run_script("recon_traced_prior", "--refine-m", "8,four", "--out-dir", str(tmp_path))
+    assert "--refine-m '8,four': give steps in metres separated by commas" in capsys.readouterr().err
