@@ -53,7 +53,10 @@ from shapely.geometry import box as square
 
 from uram_sim.bench.recon_offline import OfflineBenchConfig, belief_metrics, benchmark_fields, observe_field
 from uram_sim.city.cityfile import load_city
+from uram_sim.city.cuboids import cuboid_city
+from uram_sim.city.grid import GridSpec
 from uram_sim.city.model import Building, City
+from uram_sim.city.raster import rasterize_city
 from uram_sim.fileio import atomic_write_text
 from uram_sim.radio.dataset import dataset_dir, load_manifest
 from uram_sim.radio.field import normalize_gain_db
@@ -136,6 +139,22 @@ def city_from_height_map(height_m: np.ndarray, observed: np.ndarray, grid: Any, 
         for k, (r0, c0, r1, c1, h) in enumerate(height_map_rectangles(shown))
     ]
     return like.with_buildings(buildings, source=f"height map of {like.name}")
+
+
+def fine_grid(grid: GridSpec, cell_m: float) -> GridSpec:
+    """``grid``'s extent in cells of ``cell_m`` [m] (which must divide the grid's cell)."""
+    ratio = grid.cell_m / cell_m
+    if cell_m <= 0 or abs(ratio - round(ratio)) > 1e-9:
+        raise ValueError(f"--city-cell-m {cell_m:g}: give a cell that divides the grid's {grid.cell_m:g} m (2, 1, 0.5)")
+    rows, cols = grid.shape
+    k = round(ratio)
+    return GridSpec(grid.origin_m, cell_m, (rows * k, cols * k), grid.layer_heights_m)
+
+
+def at_cell_centres(fine_values: np.ndarray, fine: GridSpec, grid: GridSpec) -> np.ndarray:
+    """``fine_values`` on ``fine`` read at the centres of ``grid``'s cells."""
+    k = round(grid.cell_m / fine.cell_m)
+    return fine_values[k // 2 :: k, k // 2 :: k]
 
 
 def fill_inside_buildings(prior: np.ndarray, height_m: np.ndarray, layer_heights_m: tuple[float, ...]) -> np.ndarray:
@@ -228,6 +247,12 @@ def main(argv: list[str] | None = None) -> int:
         help="trace through the city the observed height map shows (boxes on its cells), or the scene's own",
     )
     p.add_argument(
+        "--city-cell-m",
+        type=float,
+        help="with --city height-map: rasterise the scene's boxes at this cell size [m] instead of taking the "
+        "observation's height map (which no observation holds below the grid's cell; full geometry only)",
+    )
+    p.add_argument(
         "--refine-m",
         default="8,4,2",
         help="steps [m] of the trace-based pattern search after the located position ('' for none)",
@@ -240,6 +265,8 @@ def main(argv: list[str] | None = None) -> int:
     positions = [v for v in args.positions.split(",") if v]
     if not positions or set(positions) - {"located", "true"}:
         p.error(f"--positions {args.positions!r}: give located, true or both")
+    if args.city_cell_m and args.city != "height-map":
+        p.error(f"--city-cell-m {args.city_cell_m:g} rasterises the scene for --city height-map, not {args.city}")
     try:
         steps_m = tuple(float(v) for v in args.refine_m.split(",") if v)
     except ValueError:
@@ -281,7 +308,13 @@ def main(argv: list[str] | None = None) -> int:
         truth, valid = maps.target[i], maps.valid[i]
         obs, _ = observe_field(maps, grid, i, SETTING, bench)
         city = load_city(folder / scene["city"])
-        if args.city == "height-map":
+        inside_height_m = obs.height_m  # the heights at the cells' centres, for the cells inside the boxes
+        if args.city == "height-map" and args.city_cell_m:
+            fine = fine_grid(grid, args.city_cell_m)
+            fine_height = rasterize_city(cuboid_city(city).boxes, fine).height_m
+            city = city_from_height_map(fine_height, np.ones(fine.shape, bool), fine, city)
+            inside_height_m = at_cell_centres(fine_height, fine, grid)
+        elif args.city == "height-map":
             city = city_from_height_map(obs.height_m, obs.height_observed, grid, city)
         base = {"map": i, "scene": scene["id"], "tx": t, "split": scene["split"]}
         rows = []
@@ -308,7 +341,7 @@ def main(argv: list[str] | None = None) -> int:
             trace_s = time.perf_counter() - t0
             prior = normalize_gain_db(gain_db).astype(np.float32)
             if args.city == "height-map":
-                prior = fill_inside_buildings(prior, obs.height_m, grid.layer_heights_m)
+                prior = fill_inside_buildings(prior, inside_height_m, grid.layer_heights_m)
             affine, _, _ = affine_to_samples(prior, obs)
             t1 = time.perf_counter()
             with_gp = kriged(affine, obs, residual_gp)
@@ -342,7 +375,12 @@ def main(argv: list[str] | None = None) -> int:
         if steps_m
         else "as the free-space search gave it"
     )
-    how = f"traced through {CITY_WORDS[args.city]} at {args.rays:.0e} rays; the located position {search}"
+    city_words = (
+        f"the scene's boxes rasterised at {args.city_cell_m:g} m" if args.city_cell_m else CITY_WORDS[args.city]
+    )
+    how = f"traced through {city_words} at {args.rays:.0e} rays" + (
+        f"; the located position {search}" if "located" in positions else ""
+    )
     write_summary(out, picked, how, grid.layer_heights_m)
     return 0
 

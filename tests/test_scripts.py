@@ -286,6 +286,11 @@ def test_traced_prior_script_rebuilds_the_city_the_height_map_shows():
     assert city.extent_m == like.extent_m and len(city.buildings) == 3
     back = rasterize_city(cuboid_city(city).boxes, grid).height_m  # the boxes the tracer meshes
     assert np.array_equal(back, np.where(observed, height, 0))
+    fine = script.fine_grid(grid, 2.0)  # the scene rasterised finer than the observation's cells
+    assert fine.shape == (12, 14) and fine.origin_m == grid.origin_m and fine.cell_m == 2.0
+    assert np.array_equal(script.at_cell_centres(np.kron(height, np.ones((2, 2))), fine, grid), height)
+    with pytest.raises(ValueError, match="--city-cell-m 3: give a cell that divides the grid's 4 m"):
+        script.fine_grid(grid, 3.0)
 
 
 def test_traced_prior_script_traces_the_located_and_true_transmitters(fixture_unet, tmp_path, run_script, capsys):
