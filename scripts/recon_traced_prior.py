@@ -171,17 +171,12 @@ def fill_inside_buildings(prior: np.ndarray, height_m: np.ndarray, layer_heights
     return out
 
 
-def affine_sse(gains_db: np.ndarray, obs: Observation) -> np.ndarray:
-    """Per trace ``(T, L, H, W)`` [dB], the squared residual of its best affine fit to the samples."""
+def affine_fit(prior: np.ndarray, obs: Observation) -> tuple[float, float, float]:
+    """``(a, b, squared residual)`` of ``a + b·prior`` fitted to the observed cells by least squares."""
     seen = obs.radio_observed
-    y = obs.radio[seen]
-    out = []
-    for g in gains_db:
-        x = normalize_gain_db(g)[seen]
-        design = np.stack([np.ones_like(x), x], axis=1)
-        _, residual, *_ = np.linalg.lstsq(design, y, rcond=None)
-        out.append(float(residual[0]) if residual.size else float(np.sum((y - y.mean()) ** 2)))
-    return np.array(out)
+    x, y = prior[seen], obs.radio[seen]
+    (a, b), *_ = np.linalg.lstsq(np.stack([np.ones_like(x), x], axis=1), y, rcond=None)
+    return float(a), float(b), float(np.sum((y - a - b * x) ** 2))
 
 
 def refine_position(
@@ -206,18 +201,17 @@ def refine_position(
         i = np.clip((cands[:, 1] // cell).astype(int), 0, rows - 1)
         j = np.clip((cands[:, 0] // cell).astype(int), 0, cols - 1)
         cands = cands[(cands[:, 2] > 1.5) & (cands[:, 2] > heights[i, j] + 0.5)]
+        if not len(cands):  # every candidate inside a building or at the ground: keep the position
+            break
         gains = tracer.trace(city, cands + origin, obs.grid, seed=seed + r).gain_db
-        best = cands[int(np.argmin(affine_sse(gains, obs)))]
+        best = cands[int(np.argmin([affine_fit(normalize_gain_db(g), obs)[2] for g in gains]))]
     return best
 
 
-def affine_to_samples(prior: np.ndarray, obs: Observation) -> tuple[np.ndarray, float, float]:
-    """``a + b·prior`` fitted to the observed cells by least squares, and ``(a, b)``."""
-    seen = obs.radio_observed
-    x, y = prior[seen], obs.radio[seen]
-    design = np.stack([np.ones_like(x), x], axis=1)
-    (a, b), *_ = np.linalg.lstsq(design, y, rcond=None)
-    return a + b * prior, float(a), float(b)
+def affine_to_samples(prior: np.ndarray, obs: Observation) -> np.ndarray:
+    """``a + b·prior`` fitted to the observed cells by least squares."""
+    a, b, _ = affine_fit(prior, obs)
+    return a + b * prior
 
 
 def kriged(prior: np.ndarray, obs: Observation, residual_gp: Any) -> np.ndarray:
@@ -342,7 +336,7 @@ def main(argv: list[str] | None = None) -> int:
             prior = normalize_gain_db(gain_db).astype(np.float32)
             if args.city == "height-map":
                 prior = fill_inside_buildings(prior, inside_height_m, grid.layer_heights_m)
-            affine, _, _ = affine_to_samples(prior, obs)
+            affine = affine_to_samples(prior, obs)
             t1 = time.perf_counter()
             with_gp = kriged(affine, obs, residual_gp)
             gp_s = time.perf_counter() - t1

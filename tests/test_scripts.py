@@ -310,3 +310,25 @@ def test_traced_prior_script_traces_the_located_and_true_transmitters(fixture_un
     with pytest.raises(SystemExit):
         run_script("recon_traced_prior", "--refine-m", "8,four", "--out-dir", str(tmp_path))
     assert "--refine-m '8,four': give steps in metres separated by commas" in capsys.readouterr().err
+
+
+def test_traced_prior_script_fits_a_trace_to_the_samples():
+    from uram_sim.city.grid import GridSpec
+    from uram_sim.recon.belief import Observation
+
+    script = load_script("recon_traced_prior")
+    grid = GridSpec(shape=(4, 5), layer_heights_m=(10.0, 20.0))
+    trace = np.random.default_rng(0).random((2, 4, 5)).astype(np.float32)
+    seen = np.zeros((2, 4, 5), bool)
+    seen[0, 1, :] = seen[1, :, 2] = True
+    radio = np.where(seen, 0.1 + 0.5 * trace, 0).astype(np.float32)
+    obs = Observation(grid, radio, seen.astype(np.int32), np.zeros((4, 5), np.float32), np.ones((4, 5), bool))
+    a, b, sse = script.affine_fit(trace, obs)
+    assert (a, b) == pytest.approx((0.1, 0.5), abs=1e-5) and sse == pytest.approx(0, abs=1e-9)
+    assert np.allclose(script.affine_to_samples(trace, obs), 0.1 + 0.5 * trace, atol=1e-5)
+    # cells inside a building above a layer take the nearest outside cell's value on that layer
+    height = np.zeros((4, 5))
+    height[0, 0] = 15.0
+    filled = script.fill_inside_buildings(trace, height, grid.layer_heights_m)
+    assert filled[0, 0, 0] in (trace[0, 0, 1], trace[0, 1, 0]) and filled[1, 0, 0] == trace[1, 0, 0]
+    assert np.array_equal(np.delete(filled[0].ravel(), 0), np.delete(trace[0].ravel(), 0))
