@@ -78,6 +78,11 @@ def main() -> None:
     parser.add_argument(
         "--variants", default=",".join(VARIANT_KEYS), help=f"which to run beside bricks: {', '.join(VARIANT_KEYS)}"
     )
+    parser.add_argument(
+        "--drjit-threads",
+        type=int,
+        help="Dr.Jit threads for the traces (default: every core, whose traces are not bit-reproducible; 1 is)",
+    )
     parser.add_argument("--out")
     args = parser.parse_args()
     chosen = [v for v in args.variants.split(",") if v]
@@ -93,7 +98,7 @@ def main() -> None:
     }
     results: dict[str, list] = {k: [] for k in variants}
     for name, cfg in variants.items():
-        tracer = SionnaTracer(cfg)
+        tracer = SionnaTracer(cfg, threads=args.drjit_threads)
         for s in _scenes(manifest, args.scenes):
             city = load_city(folder / s["city"])
             pos = np.array([t["position_m"] for t in s["transmitters"][: args.tx]])

@@ -253,7 +253,11 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--refine-rays", type=float, default=2e5, help="rays per candidate of the pattern search")
     p.add_argument("--unet", default="bayes_unet", help="the UNet to score beside the GP (a reconstructor spec)")
-    p.add_argument("--drjit-threads", type=int, help="Dr.Jit threads for the traces (default: every core)")
+    p.add_argument(
+        "--drjit-threads",
+        type=int,
+        help="Dr.Jit threads for the traces (default: every core, whose traces are not bit-reproducible; 1 is)",
+    )
     p.add_argument("--out-dir", required=True)
     args = p.parse_args(argv)
     positions = [v for v in args.positions.split(",") if v]

@@ -113,6 +113,11 @@ def main(argv: list[str] | None = None) -> int:
         help="a `uram-sim bench recon` rows.csv on the same fields: the summary then gives each "
         "reconstructor's RMSE with the truth's noise taken out (√(RMSE² − σ²) per field)",
     )
+    p.add_argument(
+        "--drjit-threads",
+        type=int,
+        help="Dr.Jit threads for the traces (default: every core, whose traces are not bit-reproducible; 1 is)",
+    )
     args = p.parse_args(argv)
 
     folder = dataset_dir(args.dataset)
@@ -138,7 +143,7 @@ def main(argv: list[str] | None = None) -> int:
         scene, t = index[i]
         radio = replace(base, samples_per_tx=scene["samples_per_tx"], runs=scene["runs"])
         if radio not in tracers:  # one per ray budget: Sionna's kernels stay warm across fields
-            tracers[radio] = SionnaTracer(radio)
+            tracers[radio] = SionnaTracer(radio, threads=args.drjit_threads)
         city = load_city(folder / scene["city"])
         stored = load_shard(folder / scene["shard"], scene["sha256"])
         t0 = time.perf_counter()

@@ -221,7 +221,9 @@ def test_trained_on_test_script_trains_the_recipe_on_the_test_fields(tmp_path, r
 def test_radio_experiments_script_traces_every_variant_of_the_dataset_card(tmp_path, run_script, capsys):
     out = tmp_path / "experiments.md"
     run_script(
-        "radio_experiments", "--dataset", "fixture", "--scenes", "1", "--tx", "1", "--samples", "1e4", "--out", str(out)
+        "radio_experiments",
+        *("--dataset", "fixture", "--scenes", "1", "--tx", "1", "--samples", "1e4", "--drjit-threads", "1"),
+        *("--out", str(out)),
     )
     lines = out.read_text().splitlines()
     rows = [line.strip("| ").split(" | ") for line in lines if line.startswith("| ") and "| variant |" not in line]
@@ -295,6 +297,7 @@ def test_traced_prior_script_rebuilds_the_city_the_height_map_shows():
 
 def test_traced_prior_script_traces_the_located_and_true_transmitters(fixture_unet, tmp_path, run_script, capsys):
     argv = ("--dataset", "fixture", "--max-maps", "1", "--rays", "2e4", "--refine-m", "4", "--refine-rays", "1e4")
+    argv += ("--drjit-threads", "1")
     run_script("recon_traced_prior", *argv, "--unet", f"bayes_unet@{fixture_unet}", "--out-dir", str(tmp_path))
     rows = _rows(tmp_path / "rows.csv")
     by = {r["predictor"]: r for r in rows}
