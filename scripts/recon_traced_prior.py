@@ -51,7 +51,14 @@ import torch
 from scipy.ndimage import distance_transform_edt
 from shapely.geometry import box as square
 
-from uram_sim.bench.recon_offline import OfflineBenchConfig, belief_metrics, benchmark_fields, observe_field
+from uram_sim.bench.recon_offline import (
+    OfflineBenchConfig,
+    belief_metrics,
+    benchmark_fields,
+    call_seed,
+    observe_field,
+    seed_reconstructor,
+)
 from uram_sim.city.cityfile import load_city
 from uram_sim.city.cuboids import cuboid_city
 from uram_sim.city.grid import GridSpec
@@ -317,6 +324,7 @@ def main(argv: list[str] | None = None) -> int:
         base = {"map": i, "scene": scene["id"], "tx": t, "split": scene["split"]}
         rows = []
         for name, rec in compared.items():
+            seed_reconstructor(rec, call_seed(bench.seed, i, SETTING, name))  # the benchmark's draws
             t0 = time.perf_counter()
             mean = rec.reconstruct(obs).mean
             rows.append(
