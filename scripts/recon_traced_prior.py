@@ -150,12 +150,9 @@ def city_from_height_map(height_m: np.ndarray, observed: np.ndarray, grid: Any, 
 
 def fine_grid(grid: GridSpec, cell_m: float) -> GridSpec:
     """``grid``'s extent in cells of ``cell_m`` [m] (which must divide the grid's cell)."""
-    ratio = grid.cell_m / cell_m
-    if cell_m <= 0 or abs(ratio - round(ratio)) > 1e-9:
+    if cell_m <= 0 or abs(grid.cell_m / cell_m - round(grid.cell_m / cell_m)) > 1e-9:
         raise ValueError(f"--city-cell-m {cell_m:g}: give a cell that divides the grid's {grid.cell_m:g} m (2, 1, 0.5)")
-    rows, cols = grid.shape
-    k = round(ratio)
-    return GridSpec(grid.origin_m, cell_m, (rows * k, cols * k), grid.layer_heights_m)
+    return GridSpec.covering(grid.extent_m, cell_m, grid.layer_heights_m)
 
 
 def at_cell_centres(fine_values: np.ndarray, fine: GridSpec, grid: GridSpec) -> np.ndarray:
@@ -202,8 +199,8 @@ def refine_position(
     heights = obs.height_m
     cell = obs.grid.cell_m
     rows, cols = heights.shape
+    unit = np.array(np.meshgrid([-1, 0, 1], [-1, 0, 1], [-1, 0, 1], indexing="ij")).reshape(3, -1).T
     for r, step in enumerate(steps_m):
-        unit = np.array(np.meshgrid([-1, 0, 1], [-1, 0, 1], [-1, 0, 1], indexing="ij")).reshape(3, -1).T
         cands = best + unit * np.array([step, step, step / 2])
         i = np.clip((cands[:, 1] // cell).astype(int), 0, rows - 1)
         j = np.clip((cands[:, 0] // cell).astype(int), 0, cols - 1)
