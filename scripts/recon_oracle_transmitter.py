@@ -21,6 +21,14 @@ cell kinds) and the rest of the benchmark's outputs, atomically.
     .venv/bin/python scripts/recon_oracle_transmitter.py train --out-dir runs/unet-oracle
     .venv/bin/python scripts/recon_oracle_transmitter.py eval --model runs/unet-oracle/model.pt \\
         --max-maps 12 --out-dir docs/bench/recon-oracle-tx
+
+``--geometry exact`` (both commands) gives the network the scene's own buildings instead of
+the height map's 4 m cells: the prior is marched through the cuboid boxes rasterised at 1 m
+and each channel averaged over a cell's sixteen 1 m cells (line of sight becomes the share
+of the cell in sight), and four more channels hold each layer's share of the cell inside
+the boxes that span its height (from 8 × 8 samples per cell), which place every wall within
+the cell and so keep its orientation. With the true position it bounds what a UNet trained
+on these maps could draw from perfect geometry and a perfect locator together.
 """
 
 from __future__ import annotations
@@ -45,7 +53,11 @@ from uram_sim.bench.recon_offline import (
     warm_up,
     write_outputs,
 )
+from uram_sim.city.cityfile import load_city
+from uram_sim.city.cuboids import Box, cuboid_city
+from uram_sim.city.raster import rasterize_city
 from uram_sim.fileio import atomic_write_text
+from uram_sim.radio.dataset import dataset_dir, load_manifest
 from uram_sim.recon.bayes_unet import load_model
 from uram_sim.recon.belief import Observation
 from uram_sim.recon.free_space import FreeSpaceConfig, free_space_maps, locate_transmitter
@@ -66,6 +78,8 @@ from uram_sim.recon.unet import BayesianUNet, UNetConfig, prior_inputs
 ORACLE = "oracle_tx_unet"
 SETTINGS = (("iid", 0.02, 1.0), ("trajectory", 1.0, 1.0))  # the benchmark's order for these flags
 CELL_KINDS = ("los", "shadow", "noray")
+GEOMETRIES = ("height-map", "exact")
+FINE_CELL_M = 1.0  # the exact geometry's raster: finer than any wall's offset within a 4 m cell matters
 
 
 def prior_config(dataset: str, grid: Any) -> FreeSpaceConfig:
@@ -106,8 +120,60 @@ def position(
     raise ValueError(f"position {mode!r}: use true, located, cnn or jitterD (D in m)")
 
 
-def with_oracle_priors(maps: MapSet, cfg: FreeSpaceConfig) -> MapSet:
-    return replace(maps, extra=np.stack([oracle_prior(maps, i, cfg)[0] for i in range(len(maps.target))]))
+class ExactGeometry:
+    """The scenes' own cuboid boxes, and what :func:`exact_channels` needs of each scene once."""
+
+    def __init__(self, dataset: str, scenes: list[str], grid: Any) -> None:
+        folder = dataset_dir(dataset)
+        wanted = set(scenes)
+        self.grid = grid
+        k = round(grid.cell_m / FINE_CELL_M)
+        self.factor = k
+        self.fine = replace(grid, cell_m=grid.cell_m / k, shape=(grid.shape[0] * k, grid.shape[1] * k))
+        self.boxes: dict[str, list[Box]] = {
+            s["id"]: cuboid_city(load_city(folder / s["city"])).boxes
+            for s in load_manifest(folder)["scenes"]
+            if s["id"] in wanted
+        }
+        self._scene: dict[str, tuple[torch.Tensor, np.ndarray]] = {}
+
+    def scene(self, scene: str) -> tuple[torch.Tensor, np.ndarray]:
+        """The 1 m height raster and ``(L, H, W)`` each layer's share of a cell inside the boxes."""
+        if scene not in self._scene:
+            boxes = self.boxes[scene]
+            height = torch.from_numpy(rasterize_city(boxes, self.fine, supersample=1).height_m)
+            inside = np.stack(
+                [
+                    rasterize_city([b for b in boxes if b.z_min_m <= h <= b.z_max_m], self.grid, supersample=8).coverage
+                    for h in self.grid.layer_heights_m
+                ]
+            )
+            self._scene[scene] = height, inside.astype(np.float32)
+        return self._scene[scene]
+
+    def channels(self, scene: str, tx_m: np.ndarray, cfg: FreeSpaceConfig) -> np.ndarray:
+        """``(4L, H, W)``: the prior's 3L channels from ``tx_m`` [m, map frame] through the 1 m
+        raster, each averaged over a cell's 1 m cells, then each layer's share of the cell inside."""
+        height, inside = self.scene(scene)
+        layers = len(self.grid.layer_heights_m)
+        fine_cfg = replace(cfg, cell_m=self.fine.cell_m, march_steps=4 * cfg.march_steps)
+        prior = free_space_maps(torch.tensor(tx_m, dtype=torch.float32), height, (layers, *self.fine.shape), fine_cfg)
+        pooled = F.avg_pool2d(prior_inputs(prior), self.factor)
+        return np.concatenate([pooled.numpy(), inside])
+
+
+def extra_channels(
+    maps: MapSet, i: int, cfg: FreeSpaceConfig, exact: ExactGeometry | None, tx_m: np.ndarray | None = None
+) -> np.ndarray:
+    """The network's extra channels of map ``i`` from its true transmitter (or ``tx_m``):
+    through the height map (``exact`` None) or through the scene's own boxes."""
+    if exact is None:
+        return oracle_prior(maps, i, cfg, tx_m)[0]
+    return exact.channels(maps.scene[i], maps.transmitter_m[i] if tx_m is None else tx_m, cfg)
+
+
+def with_oracle_priors(maps: MapSet, cfg: FreeSpaceConfig, exact: ExactGeometry | None = None) -> MapSet:
+    return replace(maps, extra=np.stack([extra_channels(maps, i, cfg, exact) for i in range(len(maps.target))]))
 
 
 class Locator(BayesianUNet):
@@ -218,9 +284,18 @@ def load_locator(path: str) -> Locator:
     return model.eval()
 
 
+def exact_geometry(args: argparse.Namespace, maps: MapSet, grid: Any) -> ExactGeometry | None:
+    if args.geometry not in GEOMETRIES:
+        raise ValueError(f"--geometry {args.geometry!r}: use one of {', '.join(GEOMETRIES)}")
+    return ExactGeometry(args.dataset, sorted(set(maps.scene)), grid) if args.geometry == "exact" else None
+
+
 def train(args: argparse.Namespace) -> None:
+    torch.set_num_threads(args.threads)
     maps, grid = load_maps(args.dataset)
-    maps = with_oracle_priors(maps, prior_config(args.dataset, grid))
+    t0 = time.perf_counter()
+    maps = with_oracle_priors(maps, prior_config(args.dataset, grid), exact_geometry(args, maps, grid))
+    print(f"{len(maps.target)} maps' priors ({args.geometry}) in {time.perf_counter() - t0:.0f} s", flush=True)
     cfg = TrainConfig(
         dataset=args.dataset,
         out_dir=args.out_dir,
@@ -251,6 +326,13 @@ def evaluate(args: argparse.Namespace) -> None:
     prior_cfg = prior_config(args.dataset, grid)
     oracle, record = load_model(args.model)
     eta, samples = float(record["eta"]), int(record["samples"])
+    exact = exact_geometry(args, maps, grid)
+    expected = 4 * len(grid.layer_heights_m) if exact else 3 * len(grid.layer_heights_m)
+    if oracle.config.extra_inputs != expected:
+        raise ValueError(
+            f"{args.model} takes {oracle.config.extra_inputs} extra channels, --geometry {args.geometry} gives "
+            f"{expected}: pass the --geometry it was trained with"
+        )
     generator = torch.Generator().manual_seed(0)
     locator = load_locator(args.locator) if args.locator else None
     others = {name: make_reconstructor(name) for name in args.compare.split(",") if name}
@@ -267,7 +349,7 @@ def evaluate(args: argparse.Namespace) -> None:
             for mode in args.positions.split(","):
                 t0 = time.perf_counter()
                 tx_m = position(mode, maps, i, obs, prior_cfg, seed=i, locator=locator)
-                extra, _ = oracle_prior(maps, i, prior_cfg, tx_m)
+                extra = extra_channels(maps, i, prior_cfg, exact, tx_m)
                 x = torch.from_numpy(np.concatenate([obs.network_input(), extra]))
                 mean, epistemic, aleatoric = (t.numpy() for t in oracle.predict(x, samples, generator=generator))
                 name = f"{ORACLE}[{mode}]"
@@ -327,6 +409,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--dataset", default="uram-150")
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--geometry", default="height-map", help=f"what the prior sees: {' or '.join(GEOMETRIES)}")
     sub = parser.add_subparsers(dest="command", required=True)
     t = sub.add_parser("train", help="train the UNet with the true transmitter's prior")
     t.add_argument("--out-dir", default="runs/unet-oracle")

@@ -194,6 +194,26 @@ def test_oracle_transmitter_prior_sees_from_the_true_transmitter_and_scores_cell
     assert rmse["share_noray"] == pytest.approx(0.25)
 
 
+def test_oracle_transmitter_exact_geometry_pools_a_finer_march_and_places_the_walls_within_cells(fixture_maps):
+    oracle = load_script("recon_oracle_transmitter")
+    cfg = oracle.prior_config("fixture", GRID)
+    exact = oracle.ExactGeometry("fixture", [fixture_maps.scene[0]], GRID)
+    assert exact.factor == 8 and exact.fine.shape == (200, 200)
+    channels = oracle.extra_channels(fixture_maps, 0, cfg, exact)
+    coarse, visible = oracle.oracle_prior(fixture_maps, 0, cfg)
+    layers = fixture_maps.target.shape[1]
+    assert channels.shape == (4 * layers, *GRID.shape)
+    in_sight, inside = channels[layers : 2 * layers], channels[3 * layers :]
+    # the same transmitter seen through finer walls: mostly the same cells in sight, but as a
+    # share of each cell, and the walls cut cells into parts
+    assert in_sight.min() >= 0 and in_sight.max() <= 1 and ((in_sight > 0) & (in_sight < 1)).any()
+    assert ((in_sight > 0.5) == visible).mean() > 0.9
+    gain_moved = np.abs(channels[:layers] - coarse[:layers])  # in 10 dB steps: the cell's mean against its centre's
+    assert np.median(gain_moved) < 0.01 and gain_moved.max() < 0.25  # most near the transmitter
+    assert ((inside > 0) & (inside < 1)).any()
+    assert ((inside >= 0.5) == ~fixture_maps.valid[0]).mean() > 0.95  # a cell is valid where its centre is out
+
+
 @pytest.mark.parametrize(
     "cfg",
     [
