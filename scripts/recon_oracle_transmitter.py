@@ -29,6 +29,10 @@ of the cell in sight), and four more channels hold each layer's share of the cel
 the boxes that span its height (from 8 × 8 samples per cell), which place every wall within
 the cell and so keep its orientation. With the true position it bounds what a UNet trained
 on these maps could draw from perfect geometry and a perfect locator together.
+
+``eval --fields fitted`` scores the training maps the network was fitted to instead of the
+test fields (the scenes its trainer held out for validation left out), which tells a gap
+between training and test maps from a fit that is as good on both.
 """
 
 from __future__ import annotations
@@ -322,9 +326,16 @@ def cell_kind_rmse(mean: np.ndarray, truth: np.ndarray, valid: np.ndarray, visib
 def evaluate(args: argparse.Namespace) -> None:
     torch.set_num_threads(args.threads)
     bench = OfflineBenchConfig(dataset=args.dataset, max_maps=args.max_maps)
-    maps, grid = load_maps(args.dataset, splits=("rl", "eval"))
-    prior_cfg = prior_config(args.dataset, grid)
     oracle, record = load_model(args.model)
+    if args.fields == "test":
+        maps, grid = load_maps(args.dataset, splits=("rl", "eval"))
+    elif args.fields == "fitted":  # the training maps, less the scenes its trainer held out for validation
+        trained = record["train_config"]
+        maps, grid = load_maps(args.dataset)
+        maps = split_validation(maps, trained["val_fraction"], trained["seed"])[0]
+    else:
+        raise ValueError(f"--fields {args.fields!r}: use test or fitted")
+    prior_cfg = prior_config(args.dataset, grid)
     eta, samples = float(record["eta"]), int(record["samples"])
     exact = exact_geometry(args, maps, grid)
     expected = 4 * len(grid.layer_heights_m) if exact else 3 * len(grid.layer_heights_m)
@@ -419,6 +430,9 @@ def main() -> None:
     e.add_argument("--compare", default="bayes_unet,gp", help="registered reconstructors to score beside it")
     e.add_argument("--locator", default=None, help="a trained locator for the position 'cnn'")
     e.add_argument("--max-maps", type=int, default=12)
+    e.add_argument(
+        "--fields", default="test", help="test: the benchmark's fields; fitted: the training maps it was fitted to"
+    )
     e.add_argument(
         "--positions", default="true,located,jitter5,jitter10", help="transmitter positions to give it (see position)"
     )
