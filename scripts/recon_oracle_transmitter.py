@@ -59,6 +59,7 @@ from uram_sim.bench.recon_offline import (
 )
 from uram_sim.city.cityfile import load_city
 from uram_sim.city.cuboids import Box, cuboid_city
+from uram_sim.city.grid import GridSpec
 from uram_sim.city.raster import rasterize_city
 from uram_sim.fileio import atomic_write_text
 from uram_sim.radio.dataset import dataset_dir, load_manifest
@@ -125,15 +126,14 @@ def position(
 
 
 class ExactGeometry:
-    """The scenes' own cuboid boxes, and what :func:`exact_channels` needs of each scene once."""
+    """The scenes' own cuboid boxes, and what :meth:`channels` needs of each scene, computed once."""
 
     def __init__(self, dataset: str, scenes: list[str], grid: Any) -> None:
         folder = dataset_dir(dataset)
         wanted = set(scenes)
         self.grid = grid
-        k = round(grid.cell_m / FINE_CELL_M)
-        self.factor = k
-        self.fine = replace(grid, cell_m=grid.cell_m / k, shape=(grid.shape[0] * k, grid.shape[1] * k))
+        self.factor = round(grid.cell_m / FINE_CELL_M)  # fine cells per cell edge, so a cell pools whole ones
+        self.fine = GridSpec.covering(grid.extent_m, grid.cell_m / self.factor, grid.layer_heights_m)
         self.boxes: dict[str, list[Box]] = {
             s["id"]: cuboid_city(load_city(folder / s["city"])).boxes
             for s in load_manifest(folder)["scenes"]
@@ -289,8 +289,6 @@ def load_locator(path: str) -> Locator:
 
 
 def exact_geometry(args: argparse.Namespace, maps: MapSet, grid: Any) -> ExactGeometry | None:
-    if args.geometry not in GEOMETRIES:
-        raise ValueError(f"--geometry {args.geometry!r}: use one of {', '.join(GEOMETRIES)}")
     return ExactGeometry(args.dataset, sorted(set(maps.scene)), grid) if args.geometry == "exact" else None
 
 
@@ -329,12 +327,10 @@ def evaluate(args: argparse.Namespace) -> None:
     oracle, record = load_model(args.model)
     if args.fields == "test":
         maps, grid = load_maps(args.dataset, splits=("rl", "eval"))
-    elif args.fields == "fitted":  # the training maps, less the scenes its trainer held out for validation
+    else:  # fitted: the training maps, less the scenes its trainer held out for validation
         trained = record["train_config"]
         maps, grid = load_maps(args.dataset)
         maps = split_validation(maps, trained["val_fraction"], trained["seed"])[0]
-    else:
-        raise ValueError(f"--fields {args.fields!r}: use test or fitted")
     prior_cfg = prior_config(args.dataset, grid)
     eta, samples = float(record["eta"]), int(record["samples"])
     exact = exact_geometry(args, maps, grid)
@@ -420,7 +416,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--dataset", default="uram-150")
     parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--geometry", default="height-map", help=f"what the prior sees: {' or '.join(GEOMETRIES)}")
+    parser.add_argument(
+        "--geometry", choices=GEOMETRIES, default="height-map", help="what the prior is marched through"
+    )
     sub = parser.add_subparsers(dest="command", required=True)
     t = sub.add_parser("train", help="train the UNet with the true transmitter's prior")
     t.add_argument("--out-dir", default="runs/unet-oracle")
@@ -431,7 +429,10 @@ def main() -> None:
     e.add_argument("--locator", default=None, help="a trained locator for the position 'cnn'")
     e.add_argument("--max-maps", type=int, default=12)
     e.add_argument(
-        "--fields", default="test", help="test: the benchmark's fields; fitted: the training maps it was fitted to"
+        "--fields",
+        choices=("test", "fitted"),
+        default="test",
+        help="test: the benchmark's fields; fitted: the training maps it was fitted to",
     )
     e.add_argument(
         "--positions", default="true,located,jitter5,jitter10", help="transmitter positions to give it (see position)"
