@@ -214,6 +214,70 @@ def test_oracle_transmitter_exact_geometry_pools_a_finer_march_and_places_the_wa
     assert ((inside >= 0.5) == ~fixture_maps.valid[0]).mean() > 0.95  # a cell is valid where its centre is out
 
 
+def test_kriging_residual_unet_starts_as_the_kriging_it_corrects(tmp_path, fixture_maps):
+    from uram_sim.recon.baselines import GPHyperprior
+    from uram_sim.recon.exact_gp import condition
+
+    kriging = load_script("recon_kriging_residual")
+    front = kriging.kriging_front("fixture")
+    assert front.cell_m == GRID.cell_m and front.layer_heights_m == GRID.layer_heights_m
+    obs = _observation(fixture_maps.target[0], fixture_maps.valid[0], 0.05)
+    radio, observed = torch.from_numpy(obs.radio), torch.from_numpy(obs.radio_observed)
+    mean, var = (t[0] for t in front.posterior(radio[None], observed[None], variance=True))
+
+    # the plain GP's conditioning, with its kernel at the hyperprior's medians written out here
+    hp = GPHyperprior()
+    scale = np.array(hp.lengthscale_m)
+    pts, values, _ = obs.samples()
+    cells = np.stack(np.meshgrid(*(np.arange(n) for n in obs.radio.shape), indexing="ij"), -1).reshape(-1, 3)
+    xyz = np.column_stack([(cells[:, 2] + 0.5) * GRID.cell_m, (cells[:, 1] + 0.5) * GRID.cell_m])
+    xyz = np.column_stack([xyz, np.array(GRID.layer_heights_m)[cells[:, 0]]])
+
+    def kernel(a, b):
+        r = np.sqrt(5) * np.linalg.norm((a[:, None] - b[None]) / scale, axis=-1)
+        return hp.outputscale * (1 + r + r * r / 3) * np.exp(-r) + hp.mean_level_var
+
+    k_train = torch.from_numpy(kernel(pts, pts) + hp.noise * np.eye(len(pts)))
+    shift, latent = condition(
+        k_train,
+        torch.from_numpy(kernel(pts, xyz)),
+        hp.outputscale + hp.mean_level_var,
+        torch.from_numpy(values - hp.mean_level),
+    )
+    assert np.allclose(mean.numpy().ravel(), hp.mean_level + shift.numpy(), atol=1e-5)
+    assert np.allclose(var.numpy().ravel(), latent.numpy(), atol=1e-5)
+    batch = front.posterior(radio[None], observed[None])[0][0]
+    assert torch.equal(batch, mean)
+    # past max_points an evenly spaced subset is kriged: a sample outside it moves nothing
+    few = replace(front, max_points=5)
+    idx = torch.nonzero(observed.reshape(-1))[:, 0]
+    unused = idx[1]  # linspace over 0 … n − 1 in 5 steps skips the second
+    moved = radio.clone().reshape(-1)
+    moved[unused] += 0.3
+    moved = moved.reshape(radio.shape)
+    assert torch.equal(few.posterior(moved[None], observed[None])[0], few.posterior(radio[None], observed[None])[0])
+
+    # untrained, the network predicts the kriged map whatever its dropout draws
+    net = kriging.KrigingResidualUNet(UNetConfig(layers=2, width=8), front)
+    x = torch.from_numpy(obs.network_input())
+    predicted, epistemic, _ = net.predict(x, samples=4)
+    assert torch.allclose(predicted, batch.clamp(kriging.PRIOR_CLIP, 1 - kriging.PRIOR_CLIP), atol=1e-6)
+    assert float(epistemic.max()) < 1e-10
+
+    # the shipped trainer builds it while the substitution is open, and the shipped network after
+    cfg = TrainConfig(
+        dataset="fixture", out_dir=str(tmp_path / "agent"), epochs=1, batch_size=4, unet=UNetConfig(layers=2, width=8)
+    )
+    with kriging.trainer_builds(lambda config: kriging.KrigingResidualUNet(config, front)):
+        assert train_bayes_unet(cfg, progress=False)["eta"] > 0
+    from uram_sim.recon import train as trainer
+
+    assert trainer.BayesianUNet is BayesianUNet
+    loaded, record = kriging.load_kriging_unet(tmp_path / "agent" / "model.pt", dataset="fixture")
+    assert record["unet"]["extra_inputs"] == 0 and loaded.config.extra_inputs == 2
+    assert not torch.equal(loaded.mean_head.weight, torch.zeros_like(loaded.mean_head.weight))  # it trained
+
+
 @pytest.mark.parametrize(
     "cfg",
     [
