@@ -18,7 +18,8 @@ sees every sample); at 2 % i.i.d. a field has 155–215.
 
 ``train``: the shipped recipe (``uram-sim train recon --epochs 200``, ``TrainConfig``'s
 defaults otherwise) with this network; ``--std-input`` gives it the kriging's posterior spread
-too (``sqrt(var / prior var)``, four more channels). ``eval``: the offline benchmark's headline
+too (``sqrt(var / prior var)``, four more channels; in session 40 its validation RMSE fell 0.005
+behind the mean-only run's, and it was stopped at epoch 121). ``eval``: the offline benchmark's headline
 settings (2 % i.i.d. and 1 km flights, the whole height map, the benchmark's own masks) for it,
 its mean taken from one pass with dropout off, the kriging alone (``kriging``, with its
 posterior variance), the shipped UNet and the plain GP. The numbers are in
