@@ -46,10 +46,11 @@ import torch.nn.functional as F
 
 import uram_sim.recon.train as unet_training
 from uram_sim.bench.recon_offline import OfflineBenchConfig, run_and_report
+from uram_sim.city.grid import GridSpec
 from uram_sim.memory import retain_freed_heap
 from uram_sim.radio.dataset import dataset_dir, load_manifest
 from uram_sim.radio.field import grid_from_doc
-from uram_sim.recon.baselines import GPHyperprior
+from uram_sim.recon.baselines import GPHyperprior, cell_points
 from uram_sim.recon.bayes_unet import BayesUNetReconstructor
 from uram_sim.recon.belief import Belief, Observation
 from uram_sim.recon.registry import register_reconstructor
@@ -74,43 +75,38 @@ class KrigingFront:
     """Kriging of a map's samples under the plain GP's hyperprior medians.
 
     Attributes:
-        cell_m: Cell side [m].
-        layer_heights_m: Altitude of each layer [m].
+        grid: The maps' grid.
         hyperprior: Whose medians are the kernel's length scales, signal and noise variance,
             and whose mean level (its prior variance added to the kernel) is integrated out.
         max_points: Observed cells kriged at most (an evenly spaced subset past it).
     """
 
-    cell_m: float
-    layer_heights_m: tuple[float, ...]
+    grid: GridSpec
     hyperprior: GPHyperprior = field(default_factory=GPHyperprior)
     max_points: int = MAX_POINTS
 
     @functools.cached_property
-    def _cells(self) -> dict[tuple[int, int], torch.Tensor]:
-        return {}
-
-    def scaled_cells(self, rows: int, cols: int) -> torch.Tensor:
-        """``(L·rows·cols, 3)`` float64 cell centres in units of the length scales, layer-major."""
-        key = (rows, cols)
-        if key not in self._cells:
-            layer, row, col = torch.meshgrid(
-                torch.arange(len(self.layer_heights_m)), torch.arange(rows), torch.arange(cols), indexing="ij"
-            )
-            heights = torch.tensor(self.layer_heights_m, dtype=torch.float64)[layer]
-            xyz = torch.stack([(col + 0.5) * self.cell_m, (row + 0.5) * self.cell_m, heights], -1).reshape(-1, 3)
-            self._cells[key] = xyz.double() / torch.tensor(self.hyperprior.lengthscale_m, dtype=torch.float64)
-        return self._cells[key]
+    def cells(self) -> torch.Tensor:
+        """``(L·H·W, 3)`` float64 cell centres in units of the length scales, in a map's ravel
+        order (the plain GP's :func:`~uram_sim.recon.baselines.cell_points`)."""
+        layers, (rows, cols) = len(self.grid.layer_heights_m), self.grid.shape
+        blank = Observation(
+            self.grid,
+            np.zeros((layers, rows, cols), np.float32),
+            np.zeros((layers, rows, cols), np.int32),
+            np.zeros((rows, cols), np.float32),
+            np.zeros((rows, cols), bool),
+        )
+        return torch.from_numpy(cell_points(blank) / np.asarray(self.hyperprior.lengthscale_m))
 
     def _solve(self, radio: torch.Tensor, observed: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """The kriged cells' points, the Cholesky factor of the samples' covariance and its
         solve against the samples' residuals, for one map ``(L, H, W)``."""
         hp = self.hyperprior
-        cells = self.scaled_cells(*radio.shape[-2:])
         idx = torch.nonzero(observed.reshape(-1) > 0)[:, 0]
         if len(idx) > self.max_points:
             idx = idx[torch.linspace(0, len(idx) - 1, self.max_points).round().long()]
-        pts = cells[idx]
+        pts = self.cells[idx]
         k_train = hp.outputscale * _matern52_(torch.cdist(pts, pts)) + hp.mean_level_var
         k_train += hp.noise * torch.eye(len(idx), dtype=torch.float64)
         chol = torch.linalg.cholesky(k_train)
@@ -135,12 +131,11 @@ class KrigingFront:
         with ``variance``, their latent posterior variances (else ``None``), float32."""
         mean = torch.full(radio.shape, self.hyperprior.mean_level, dtype=torch.float32)
         var = torch.full(radio.shape, self.prior_var, dtype=torch.float32) if variance else None
-        cells = self.scaled_cells(*radio.shape[-2:])
         for b in range(radio.shape[0]):
             if not (observed[b] > 0).any():
                 continue
             pts, chol, alpha = self._solve(radio[b], observed[b])
-            k_cross = self.cross(cells, pts)
+            k_cross = self.cross(self.cells, pts)
             mean[b] += (k_cross @ alpha.float()).reshape(radio.shape[1:])
             if var is not None:
                 # float32: the variance is an input and a belief, not a solve to reuse
@@ -182,9 +177,8 @@ class KrigingResidualUNet(BayesianUNet):
 
 
 def kriging_front(dataset: str) -> KrigingFront:
-    """The front end at the dataset's cells and altitudes."""
-    grid = grid_from_doc(load_manifest(dataset_dir(dataset))["grid"])
-    return KrigingFront(float(grid.cell_m), tuple(float(h) for h in grid.layer_heights_m))
+    """The front end on the dataset's grid."""
+    return KrigingFront(grid_from_doc(load_manifest(dataset_dir(dataset))["grid"]))
 
 
 @contextlib.contextmanager
@@ -200,19 +194,19 @@ def trainer_builds(network: Any) -> Iterator[None]:
         unet_training.BayesianUNet = shipped
 
 
-def load_kriging_unet(path: str | Path, dataset: str = "uram-150") -> tuple[KrigingResidualUNet, dict]:
-    """The network ``train`` wrote to ``path`` and its record (η, S, statistics)."""
+def load_kriging_unet(path: str | Path) -> tuple[KrigingResidualUNet, dict]:
+    """The network ``train`` wrote to ``path`` (its kriging on the grid of the dataset it was
+    trained on) and its record (η, S, statistics)."""
     record = load_torch(path, what="kriging-residual UNet", fix=f"train one with `{Path(__file__).name} train`")
-    config, front = UNetConfig.from_doc(record["unet"]), kriging_front(dataset)
+    config, front = UNetConfig.from_doc(record["unet"]), kriging_front(record["train_config"]["dataset"])
     # the trainer stores the shipped UNet's config; whether the kriged spread is an input shows in the stem
     stem_inputs = record["state_dict"]["stem.0.weight"].shape[1]
-    nets = [KrigingResidualUNet(config, front, std_input) for std_input in (False, True)]
-    matching = [net for net in nets if net.stem[0].in_channels == stem_inputs]
-    if not matching:
-        raise ValueError(
-            f"{path}: its stem takes {stem_inputs} channels, which no KrigingResidualUNet of its config does"
-        )
-    model = matching[0]
+    for std_input in (False, True):
+        model = KrigingResidualUNet(config, front, std_input)
+        if model.stem[0].in_channels == stem_inputs:
+            break
+    else:
+        raise ValueError(f"{path}: its stem takes {stem_inputs} channels, no KrigingResidualUNet of its config's")
     model.load_state_dict(record["state_dict"])
     return model.to(memory_format=torch.channels_last).eval(), record
 
@@ -235,7 +229,9 @@ class KrigingUNetDropoutOffMean(KrigingUNetReconstructor):
     """:class:`KrigingUNetReconstructor` whose mean is one pass with dropout off (the weights
     scaled as dropout trains them) instead of the mean of the S passes; the variances are the
     passes' as before. On the validation masks the dropout-off pass scored 0.0840 against 0.0881
-    for the mean of ten; on the benchmark's 60 fields the two are within 0.0001."""
+    for the mean of ten; on the benchmark's 60 fields the two are within 0.0001. It kriges the
+    observation twice (in the passes and in the pass with dropout off), so its latency is not
+    the network's."""
 
     name = "kriging_unet_dropout_off"
 
@@ -251,13 +247,11 @@ class KrigingReconstructor:
 
     name = "kriging"
 
-    def __init__(self, dataset: str = "uram-150") -> None:
-        self.front = kriging_front(dataset)
-
     def reconstruct(self, observation: Observation) -> Belief:
+        front = KrigingFront(observation.grid)
         radio, observed = (torch.from_numpy(np.asarray(a)) for a in (observation.radio, observation.radio_observed))
-        mean, var = (t[0] for t in self.front.posterior(radio[None].float(), observed[None], variance=True))
-        noise = np.full(radio.shape, self.front.hyperprior.noise, np.float32)
+        mean, var = (t[0] for t in front.posterior(radio[None].float(), observed[None], variance=True))
+        noise = np.full(radio.shape, front.hyperprior.noise, np.float32)
         return Belief(mean.numpy(), var.numpy(), noise)
 
 

@@ -220,7 +220,7 @@ def test_kriging_residual_unet_starts_as_the_kriging_it_corrects(tmp_path, fixtu
 
     kriging = load_script("recon_kriging_residual")
     front = kriging.kriging_front("fixture")
-    assert front.cell_m == GRID.cell_m and front.layer_heights_m == GRID.layer_heights_m
+    assert front.grid == GRID
     obs = _observation(fixture_maps.target[0], fixture_maps.valid[0], 0.05)
     radio, observed = torch.from_numpy(obs.radio), torch.from_numpy(obs.radio_observed)
     mean, var = (t[0] for t in front.posterior(radio[None], observed[None], variance=True))
@@ -273,7 +273,7 @@ def test_kriging_residual_unet_starts_as_the_kriging_it_corrects(tmp_path, fixtu
     from uram_sim.recon import train as trainer
 
     assert trainer.BayesianUNet is BayesianUNet
-    loaded, record = kriging.load_kriging_unet(tmp_path / "agent" / "model.pt", dataset="fixture")
+    loaded, record = kriging.load_kriging_unet(tmp_path / "agent" / "model.pt")
     assert record["unet"]["extra_inputs"] == 0 and loaded.config.extra_inputs == 2
     assert not torch.equal(loaded.mean_head.weight, torch.zeros_like(loaded.mean_head.weight))  # it trained
 
