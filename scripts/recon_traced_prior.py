@@ -9,12 +9,17 @@ observation holds neither. This diagnostic takes the offline benchmark's observa
 same noise), locates the transmitter from the samples with the free-space prior's search
 (``uram_sim.recon.free_space.locate_transmitter``), refines the position by a pattern search
 that traces candidates and keeps the one whose trace fits the samples best, and traces the
-field from there with the dataset's own Sionna RT settings, through one of two cities:
+field from there with the dataset's own Sionna RT settings, through one of three cities:
 
 - ``--city height-map`` (the default): what the observation shows, a box on each rectangle of
   observed 4 m cells of one roof height; cells inside those boxes, which no ray reaches, take
   the nearest outside cell's value;
-- ``--city true``: the scene's own city, which no observation holds (an upper bound).
+- ``--city oriented``: the same height map, with each patch of one roof height fitted by oriented
+  boxes (up to six, at any angle) that rasterise back to it, so that walls keep an angle the
+  cells square off (:func:`city_from_oriented_boxes`);
+- ``--city true``: the scene's own city, which no observation holds (an upper bound);
+  ``--perturb-shift-m`` and ``--perturb-rotate-deg`` move and turn each of its buildings at
+  random first, which measures how exactly the walls must stand.
 
 It scores, per position (``located``, and ``true`` for the bound):
 
@@ -35,6 +40,10 @@ Nothing here ships: a located, refined trace costs 30–40 s, where a belief upd
     .venv/bin/python scripts/recon_traced_prior.py --max-maps 12 --out-dir docs/bench/recon-traced-prior/height-map-city
     .venv/bin/python scripts/recon_traced_prior.py --max-maps 12 --city true \\
         --out-dir docs/bench/recon-traced-prior/scene-city
+    .venv/bin/python scripts/recon_traced_prior.py --max-maps 12 --city oriented \\
+        --out-dir docs/bench/recon-traced-prior/oriented-boxes
+    .venv/bin/python scripts/recon_traced_prior.py --max-maps 12 --city true --positions true --refine-m '' \\
+        --perturb-shift-m 1 --out-dir docs/bench/recon-traced-prior/scene-city-moved-1m-0deg
 """
 
 from __future__ import annotations
@@ -48,7 +57,9 @@ from typing import Any
 
 import numpy as np
 import torch
-from scipy.ndimage import distance_transform_edt
+from scipy import ndimage
+from shapely import affinity
+from shapely.geometry import Point, Polygon
 from shapely.geometry import box as square
 
 from uram_sim.bench.recon_offline import (
@@ -74,8 +85,15 @@ from uram_sim.recon.registry import make_reconstructor
 from uram_sim.recon.train import free_space_for_dataset, load_maps
 
 SETTING = ("iid", 0.02, 1.0)  # the issue's headline: 2 % i.i.d., full geometry
-CITY_WORDS = {"height-map": "the city the height map shows", "true": "the scene's own city"}
+CITY_WORDS = {
+    "height-map": "the city the height map shows",
+    "oriented": "oriented boxes fitted to the height map",
+    "true": "the scene's own city",
+}
 SEED_OFFSET = 2_000_003  # far from the build's seeds and from truth_noise_floor's
+RASTER_SAMPLES = 4  # rasterize_city's samples per cell edge, so that a fit is scored as it rasterises
+YAWS_RAD = np.radians(np.arange(0.0, 90.0, 1.0))
+GROUND, LOWER = -1, -2  # kinds of the cells around a roof patch: the ground's, or a lower building's
 
 
 def columns(layers: int) -> list[str]:
@@ -148,6 +166,177 @@ def city_from_height_map(height_m: np.ndarray, observed: np.ndarray, grid: Any, 
     return like.with_buildings(buildings, source=f"height map of {like.name}")
 
 
+def raster_samples(cells_rc: np.ndarray, grid: GridSpec) -> np.ndarray:
+    """``(N, S, 2)`` the raster's sample points [m] in each cell ``(row, col)``."""
+    x0, y0 = grid.origin_m
+    c = grid.cell_m
+    off = (np.arange(RASTER_SAMPLES) + 0.5) / RASTER_SAMPLES
+    px = x0 + (cells_rc[:, 1, None, None] + off[None, None, :]) * c
+    py = y0 + (cells_rc[:, 0, None, None] + off[None, :, None]) * c
+    px, py = np.broadcast_arrays(px, py)
+    return np.stack([px.reshape(len(cells_rc), -1), py.reshape(len(cells_rc), -1)], -1)
+
+
+def roof_patches(height_m: np.ndarray) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, float]]:
+    """Per 4-connected patch of one roof height: its cells, the cells around it (within two cells
+    of its bounding box, not higher) with their kind, and the height."""
+    out = []
+    for h in np.unique(height_m[height_m > 0]):
+        lab, n = ndimage.label(height_m == h)
+        for k in range(1, n + 1):
+            m = lab == k
+            rows, cols = np.nonzero(m)
+            near = np.zeros_like(m)
+            near[max(0, rows.min() - 2) : rows.max() + 3, max(0, cols.min() - 2) : cols.max() + 3] = True
+            around = np.argwhere(near & ~m & (height_m <= h))
+            kind = np.where(height_m[tuple(around.T)] > 0, LOWER, GROUND)
+            out.append((np.argwhere(m), around, kind, float(h)))
+    return out
+
+
+def box_hits(points: torch.Tensor, boxes: torch.Tensor, soft_m: float = 0.0) -> torch.Tensor:
+    """Inside-ness ``(N, S, K)`` of ``points`` (torch ``(N, S, 2)``) in ``boxes`` (torch ``(K, 5)``:
+    centre x, y, half sizes along and across yaw, yaw): 0/1, or a sigmoid over ``soft_m`` [m]."""
+    cs, sn = torch.cos(boxes[:, 4]), torch.sin(boxes[:, 4])
+    d = points[:, :, None, :] - boxes[None, None, :, :2]
+    u = d[..., 0] * cs + d[..., 1] * sn
+    v = -d[..., 0] * sn + d[..., 1] * cs
+    if soft_m == 0:
+        return ((boxes[:, 2] - u.abs() > 0) & (boxes[:, 3] - v.abs() > 0)).double()
+    return torch.sigmoid((boxes[:, 2] - u.abs()) / soft_m) * torch.sigmoid((boxes[:, 3] - v.abs()) / soft_m)
+
+
+def margins(points: torch.Tensor, want: torch.Tensor, boxes: torch.Tensor, soft_m: float = 0.0) -> torch.Tensor:
+    """Per cell, how far the union of ``boxes`` is inside what the raster shows (> 0: it
+    rasterises as shown): a patch cell (``want`` 1) half covered, a ground cell less than half,
+    a lower building's cell touched at no sample."""
+    union = 1 - torch.prod(1 - box_hits(points, boxes, soft_m), dim=2)
+    cov, top = union.mean(1), union.max(1).values
+    return torch.where(want > 0, cov - 0.5, torch.where(want == GROUND, 0.5 - cov, 0.5 - top))
+
+
+def box_around(points_xy: np.ndarray, yaw: float, pad_m: float) -> np.ndarray:
+    """The box at ``yaw`` around ``points_xy`` (M, 2), each side ``pad_m`` past the outermost."""
+    cs, sn = np.cos(yaw), np.sin(yaw)
+    u = points_xy[:, 0] * cs + points_xy[:, 1] * sn
+    v = -points_xy[:, 0] * sn + points_xy[:, 1] * cs
+    uc, vc = (u.max() + u.min()) / 2, (v.max() + v.min()) / 2
+    return np.array([uc * cs - vc * sn, uc * sn + vc * cs, np.ptp(u) / 2 + pad_m, np.ptp(v) / 2 + pad_m, yaw])
+
+
+def best_box(centres_xy: np.ndarray, points: torch.Tensor, want: torch.Tensor, cell_m: float) -> np.ndarray:
+    """Of the boxes around ``centres_xy`` at each of YAWS_RAD (padded by 0, ¼ or ½ a cell), the
+    one under which the fewest cells break what the raster shows."""
+    cands = np.array([box_around(centres_xy, yaw, pad) for yaw in YAWS_RAD for pad in (0, cell_m / 4, cell_m / 2)])
+    broken = [int((margins(points, want, torch.tensor(b[None])) <= 0).sum()) for b in cands]
+    return cands[int(np.argmin(broken))]
+
+
+def refine(points: torch.Tensor, want: torch.Tensor, boxes: np.ndarray, steps: int = 150) -> np.ndarray:
+    """``boxes`` moved, sized and turned by Adam so that they rasterise as shown: a logistic loss
+    on the cells' margins, the cells around the patch weighted 3 ×, so that the boxes err
+    inwards, where a cell of its own can fill what they miss."""
+    p = torch.tensor(boxes[:, [0, 1, 4]], requires_grad=True)
+    log_half = torch.tensor(np.log(np.maximum(boxes[:, 2:4], 0.3)), requires_grad=True)
+    weight = torch.where(want > 0, 1.0, 3.0)
+    opt = torch.optim.Adam([p, log_half], lr=0.05)
+    for _ in range(steps):
+        b = torch.cat([p[:, :2], torch.exp(log_half), p[:, 2:]], dim=1)
+        loss = (weight * torch.nn.functional.softplus(-20 * margins(points, want, b, soft_m=0.25))).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        return torch.cat([p[:, :2], torch.exp(log_half), p[:, 2:]], dim=1).numpy()
+
+
+def fit_patch(
+    cells: np.ndarray, around: np.ndarray, kind: np.ndarray, grid: GridSpec, max_boxes: int = 6
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """Oriented boxes ``(K, 5)`` for one roof patch (:func:`roof_patches`) and the patch cells
+    they leave uncovered, or ``None`` where they spill onto a cell around it. Greedy: each round
+    puts a box on the largest connected piece of the cells still uncovered, at the yaw (1° steps)
+    under which it breaks the fewest cells, and refines all the boxes together; it stops when at
+    most one cell in twenty is uncovered, or at ``max_boxes``."""
+    points = torch.tensor(raster_samples(np.concatenate([cells, around]), grid))
+    want = torch.tensor(np.concatenate([np.ones(len(cells)), kind]).astype(float))
+    x0, y0 = grid.origin_m
+    centres_xy = np.stack([x0 + (cells[:, 1] + 0.5) * grid.cell_m, y0 + (cells[:, 0] + 0.5) * grid.cell_m], -1)
+    boxes = np.zeros((0, 5))
+    missed = np.ones(len(cells), bool)
+    n = len(cells)
+    while missed.any() and len(boxes) < max_boxes:
+        mask = np.zeros(grid.shape, bool)
+        mask[tuple(cells[missed].T)] = True
+        lab, count = ndimage.label(mask)
+        piece = lab[tuple(cells.T)] == 1 + int(np.argmax(ndimage.sum(mask, lab, range(1, count + 1))))
+        # the new box is placed on its piece alone: the patch's other cells neither count for it nor against it
+        keep = np.concatenate([piece, np.ones(len(around), bool)])
+        boxes = np.vstack([boxes, best_box(centres_xy[piece], points[keep], want[keep], grid.cell_m)])
+        boxes = refine(points, want, boxes)
+        m = margins(points, want, torch.tensor(boxes)).numpy()
+        missed = m[:n] <= 0
+        if missed.sum() <= n // 20:
+            break
+    if (m[n:] <= 0).any():
+        return None
+    return boxes, cells[missed]
+
+
+def city_from_oriented_boxes(height_m: np.ndarray, observed: np.ndarray, grid: GridSpec, like: City) -> City:
+    """The city an observation shows, with the walls turned as its roofs suggest: per 4-connected
+    patch of one observed roof height, up to six oriented boxes fitted so that they rasterise
+    back to the patch (:func:`fit_patch`); the patch cells they miss, and every cell of a patch
+    no boxes fit without spilling onto its neighbours, as cell squares. So the city rasterises
+    to the height map as :func:`city_from_height_map`'s does, save where boxes and squares of one
+    patch together cover a neighbour's cell, but a wall can stand at any angle."""
+    x0, y0 = grid.origin_m
+    c = grid.cell_m
+    shown = np.where(observed, height_m, 0.0)
+    buildings = []
+    for cells, around, kind, h in roof_patches(shown):
+        fit = fit_patch(cells, around, kind, grid)
+        rest = cells if fit is None else fit[1]
+        pieces = [] if fit is None else [oriented_rectangle(*box) for box in fit[0]]
+        pieces += [square(x0 + j * c, y0 + i * c, x0 + (j + 1) * c, y0 + (i + 1) * c) for i, j in rest]
+        buildings += [
+            Building(f"o{len(buildings) + k}", piece, h, tags={"fitted": str(k < len(pieces) - len(rest))})
+            for k, piece in enumerate(pieces)
+        ]
+    return like.with_buildings(buildings, source=f"oriented boxes fitted to the height map of {like.name}")
+
+
+def oriented_rectangle(cx: float, cy: float, half_along: float, half_across: float, yaw_rad: float) -> Polygon:
+    """The plan rectangle of a box ``(centre x, y, half sizes along and across yaw, yaw)`` [m, rad]."""
+    return affinity.translate(
+        affinity.rotate(square(-half_along, -half_across, half_along, half_across), yaw_rad, (0, 0), True), cx, cy
+    )
+
+
+def perturbed_city(
+    city: City, shift_m: float, rotate_deg: float, transmitter_m: np.ndarray, seed: int
+) -> tuple[City, int]:
+    """``city`` with each building moved by ``(dx, dy)`` drawn uniformly in ``±shift_m`` [m]
+    and turned about its footprint's centroid by an angle drawn uniformly in ``±rotate_deg``
+    [deg], so that its walls keep their shape but stand up to about ``shift_m`` from where
+    they are. A building that would then hold the transmitter (``transmitter_m``, the city's
+    frame, with half a metre to spare) stays where it is. Returns the city and how many
+    buildings stayed."""
+    if shift_m == 0 and rotate_deg == 0:
+        return city, 0
+    rng = np.random.default_rng(seed)
+    tx = Point(transmitter_m[:2])
+    moved, kept = [], 0
+    for b in city.buildings:
+        dx, dy = rng.uniform(-shift_m, shift_m, 2)
+        angle = rng.uniform(-rotate_deg, rotate_deg)
+        fp = affinity.translate(affinity.rotate(b.footprint, angle, origin="centroid"), dx, dy)
+        if fp.buffer(0.5).contains(tx) and transmitter_m[2] < b.height_m + 0.5:
+            fp, kept = b.footprint, kept + 1
+        moved.append(replace(b, footprint=fp))
+    return city.with_buildings(moved, source=f"{city.name}, each building moved ±{shift_m:g} m, ±{rotate_deg:g}°"), kept
+
+
 def fine_grid(grid: GridSpec, cell_m: float) -> GridSpec:
     """``grid``'s extent in cells of ``cell_m`` [m] (which must divide the grid's cell)."""
     if cell_m <= 0 or abs(grid.cell_m / cell_m - round(grid.cell_m / cell_m)) > 1e-9:
@@ -170,7 +359,7 @@ def fill_inside_buildings(prior: np.ndarray, height_m: np.ndarray, layer_heights
     for k, z in enumerate(layer_heights_m):
         inside = height_m > z
         if inside.any() and not inside.all():
-            _, (rows, cols) = distance_transform_edt(inside, return_indices=True)
+            _, (rows, cols) = ndimage.distance_transform_edt(inside, return_indices=True)
             out[k] = prior[k][rows, cols]
     return out
 
@@ -240,15 +429,29 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--positions", default="located,true", help="comma-separated: located, true")
     p.add_argument(
         "--city",
-        choices=("height-map", "true"),
+        choices=("height-map", "oriented", "true"),
         default="height-map",
-        help="trace through the city the observed height map shows (boxes on its cells), or the scene's own",
+        help="trace through the city the observed height map shows (boxes on its cells), oriented boxes fitted "
+        "to it, or the scene's own",
     )
     p.add_argument(
         "--city-cell-m",
         type=float,
-        help="with --city height-map: rasterise the scene's boxes at this cell size [m] instead of taking the "
+        help="with --city height-map or oriented: rasterise the scene's boxes at this cell size [m] instead of "
+        "taking the "
         "observation's height map (which no observation holds below the grid's cell; full geometry only)",
+    )
+    p.add_argument(
+        "--perturb-shift-m",
+        type=float,
+        default=0.0,
+        help="with --city true: move each building by up to this much in x and y [m], drawn from the scene's seed",
+    )
+    p.add_argument(
+        "--perturb-rotate-deg",
+        type=float,
+        default=0.0,
+        help="with --city true: turn each building about its centroid by up to this angle [deg]",
     )
     p.add_argument(
         "--refine-m",
@@ -267,8 +470,15 @@ def main(argv: list[str] | None = None) -> int:
     positions = [v for v in args.positions.split(",") if v]
     if not positions or set(positions) - {"located", "true"}:
         p.error(f"--positions {args.positions!r}: give located, true or both")
-    if args.city_cell_m and args.city != "height-map":
-        p.error(f"--city-cell-m {args.city_cell_m:g} rasterises the scene for --city height-map, not {args.city}")
+    if args.city_cell_m and args.city == "true":
+        p.error(f"--city-cell-m {args.city_cell_m:g} rasterises the scene for --city height-map or oriented, not true")
+    perturbing = args.perturb_shift_m > 0 or args.perturb_rotate_deg > 0
+    if min(args.perturb_shift_m, args.perturb_rotate_deg) < 0:
+        p.error("--perturb-shift-m and --perturb-rotate-deg: give sizes of 0 or more")
+    if perturbing and (args.city != "true" or args.positions != "true"):
+        p.error(
+            "--perturb-shift-m / --perturb-rotate-deg move the scene's own buildings: give --city true --positions true"
+        )
     try:
         steps_m = tuple(float(v) for v in args.refine_m.split(",") if v)
     except ValueError:
@@ -296,9 +506,9 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     table = out / "rows.csv"
-    if table.is_file() and next(csv.reader(table.open())) != header:
+    if table.is_file() and next(csv.reader(table.read_text().splitlines())) != header:
         raise ValueError(f"{table} has other columns than this script writes; give another --out-dir")
-    done = {int(r["map"]) for r in csv.DictReader(table.open())} if table.is_file() else set()
+    done = {int(r["map"]) for r in csv.DictReader(table.read_text().splitlines())} if table.is_file() else set()
     if not table.is_file():
         with table.open("w", newline="") as f:
             csv.writer(f).writerow(header)
@@ -311,13 +521,33 @@ def main(argv: list[str] | None = None) -> int:
         obs, _ = observe_field(maps, grid, i, SETTING, bench)
         city = load_city(folder / scene["city"])
         inside_height_m = obs.height_m  # the heights at the cells' centres, for the cells inside the boxes
-        if args.city == "height-map" and args.city_cell_m:
+        shown = (grid, obs.height_m, obs.height_observed)  # the grid, the heights and the cells seen
+        if args.city_cell_m:
             fine = fine_grid(grid, args.city_cell_m)
             fine_height = rasterize_city(cuboid_city(city).boxes, fine).height_m
-            city = city_from_height_map(fine_height, np.ones(fine.shape, bool), fine, city)
+            shown = (fine, fine_height, np.ones(fine.shape, bool))
             inside_height_m = at_cell_centres(fine_height, fine, grid)
-        elif args.city == "height-map":
-            city = city_from_height_map(obs.height_m, obs.height_observed, grid, city)
+        if args.city == "height-map":
+            city = city_from_height_map(shown[1], shown[2], shown[0], city)
+        elif args.city == "oriented":
+            t_fit = time.perf_counter()
+            city = city_from_oriented_boxes(shown[1], shown[2], shown[0], city)
+            fitted = sum(b.tags["fitted"] == "True" for b in city.buildings)
+            print(
+                f"field {i}: {fitted} oriented boxes and {len(city.buildings) - fitted} cell squares fitted in "
+                f"{time.perf_counter() - t_fit:.0f} s",
+                flush=True,
+            )
+        elif perturbing:
+            city, kept = perturbed_city(
+                city,
+                args.perturb_shift_m,
+                args.perturb_rotate_deg,
+                maps.transmitter_m[i] + origin,
+                scene["seed"] + SEED_OFFSET + 7919 * t,
+            )
+            if kept:
+                print(f"field {i}: {kept} building(s) left in place, the transmitter beside them", flush=True)
         base = {"map": i, "scene": scene["id"], "tx": t, "split": scene["split"]}
         rows = []
         for name, rec in compared.items():
@@ -343,7 +573,7 @@ def main(argv: list[str] | None = None) -> int:
             gain_db = tracer.trace(city, (tx + origin)[None], grid, seed=scene["seed"] + SEED_OFFSET + t).gain_db[0]
             trace_s = time.perf_counter() - t0
             prior = normalize_gain_db(gain_db).astype(np.float32)
-            if args.city == "height-map":
+            if args.city in ("height-map", "oriented"):
                 prior = fill_inside_buildings(prior, inside_height_m, grid.layer_heights_m)
             affine = affine_to_samples(prior, obs)
             t1 = time.perf_counter()
@@ -379,8 +609,16 @@ def main(argv: list[str] | None = None) -> int:
         else "as the free-space search gave it"
     )
     city_words = (
-        f"the scene's boxes rasterised at {args.city_cell_m:g} m" if args.city_cell_m else CITY_WORDS[args.city]
+        f"the scene's boxes rasterised at {args.city_cell_m:g} m"
+        + (", fitted by oriented boxes" if args.city == "oriented" else "")
+        if args.city_cell_m
+        else CITY_WORDS[args.city]
     )
+    if perturbing:
+        city_words += (
+            f", each building moved by up to ±{args.perturb_shift_m:g} m in x and y and turned by up to "
+            f"±{args.perturb_rotate_deg:g}°"
+        )
     how = f"traced through {city_words} at {args.rays:.0e} rays" + (
         f"; the located position {search}" if "located" in positions else ""
     )
@@ -389,7 +627,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def write_summary(out: Path, picked: list[int], how: str, layer_heights_m: tuple[float, ...]) -> None:
-    rows = [r for r in csv.DictReader((out / "rows.csv").open()) if int(r["map"]) in picked]
+    rows = [r for r in csv.DictReader((out / "rows.csv").read_text().splitlines()) if int(r["map"]) in picked]
     by: dict[str, dict[int, dict[str, str]]] = {}
     for r in rows:
         by.setdefault(r["predictor"], {})[int(r["map"])] = r

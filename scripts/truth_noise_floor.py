@@ -128,11 +128,11 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     table = out / "fields.csv"
-    done = {int(r["field"]) for r in csv.DictReader(table.open())} if table.is_file() else set()
+    done = {int(r["field"]) for r in csv.DictReader(table.read_text().splitlines())} if table.is_file() else set()
     if not table.is_file():
         with table.open("w", newline="") as f:
             csv.writer(f).writerow(FIELDS)
-    elif next(csv.reader(table.open())) != FIELDS:
+    elif next(csv.reader(table.read_text().splitlines())) != FIELDS:
         raise ValueError(f"{table} has other columns than this script writes; give another --out-dir")
     (out / "traces").mkdir(exist_ok=True)
     tracers: dict[RadioConfig, SionnaTracer] = {}
@@ -183,7 +183,7 @@ def _npz(**arrays: np.ndarray) -> bytes:
 
 
 def write_summary(out: Path, picked: list[int], trace_as: str, max_maps: int, bench_rows: str | None = None) -> None:
-    rows = [r for r in csv.DictReader((out / "fields.csv").open()) if int(r["field"]) in picked]
+    rows = [r for r in csv.DictReader((out / "fields.csv").read_text().splitlines()) if int(r["field"]) in picked]
     if not rows:
         print("no field traced", file=sys.stderr)
         return

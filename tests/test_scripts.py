@@ -295,6 +295,64 @@ def test_traced_prior_script_rebuilds_the_city_the_height_map_shows():
         script.fine_grid(grid, 3.0)
 
 
+def test_traced_prior_script_fits_oriented_boxes_that_rasterise_back_to_the_height_map():
+    from shapely import affinity, union_all
+    from shapely.geometry import box
+
+    from uram_sim.city.grid import GridSpec
+    from uram_sim.city.model import Building, City
+    from uram_sim.city.raster import rasterize_city
+
+    def iou(plan, shape):
+        return plan.intersection(shape).area / plan.union(shape).area
+
+    script = load_script("recon_traced_prior")
+    grid = GridSpec(origin_m=(0.0, 0.0), cell_m=4.0, shape=(16, 16), layer_heights_m=(10.0,))
+    turned = affinity.rotate(box(12, 14, 44, 30), 27.0, origin="centroid")  # 32 m x 16 m at 27 degrees
+    truth = (Building("t", turned, 18.0), Building("low", box(44, 44, 56, 52), 6.0))
+    height = rasterize_city(truth, grid).height_m
+    like = City("c", (0.0, 0.0, 64.0, 64.0), ())
+    observed = np.ones(height.shape, bool)
+    city = script.city_from_oriented_boxes(height, observed, grid, like)
+    assert np.array_equal(rasterize_city(city, grid).height_m, height)  # what the observation shows, cell for cell
+    fitted = [b.footprint for b in city.buildings if b.tags["fitted"] == "True" and b.height_m == 18.0]
+    assert fitted, "the turned building is fitted by oriented boxes, not cell squares"
+    edge = np.diff(np.array(max(fitted, key=lambda f: f.area).exterior.coords)[:2], axis=0)[0]
+    yaw = np.degrees(np.arctan2(edge[1], edge[0])) % 90
+    assert min(abs(yaw - 27.0), 90 - abs(yaw - 27.0)) < 6  # the walls' angle, which the cells square off
+    stairs = script.city_from_height_map(np.where(height == 18.0, height, 0), observed, grid, like)
+    assert iou(union_all(fitted), turned) > iou(union_all([b.footprint for b in stairs.buildings]), turned)
+    hidden = observed.copy()
+    hidden[:, 8:] = False  # an unseen roof is not in the city
+    assert all(b.height_m == 18.0 for b in script.city_from_oriented_boxes(height, hidden, grid, like).buildings)
+
+
+def test_traced_prior_script_moves_each_building_by_at_most_the_shift_asked():
+    from shapely.geometry import box
+
+    from uram_sim.city.model import Building, City
+
+    script = load_script("recon_traced_prior")
+    buildings = (
+        Building("a", box(10, 10, 30, 20), 15.0),
+        Building("b", box(50, 50, 60, 80), 9.0),
+        Building("c", box(80, 0, 90, 10), 30.0),  # the transmitter stands at its wall
+    )
+    city = City("c", (0.0, 0.0, 100.0, 100.0), buildings)
+    tx = np.array([90.2, 5.0, 4.0])
+    same, kept = script.perturbed_city(city, 0.0, 0.0, tx, seed=1)
+    assert kept == 0 and all(a.footprint.equals(b.footprint) for a, b in zip(same.buildings, buildings, strict=True))
+    moved, kept = script.perturbed_city(city, 1.0, 3.0, tx, seed=1)
+    assert kept == 1 and moved.buildings[2].footprint.equals(buildings[2].footprint)
+    for before, after in zip(buildings[:2], moved.buildings[:2], strict=True):
+        shift = np.subtract(after.footprint.centroid.coords[0], before.footprint.centroid.coords[0])
+        assert 0 < np.abs(shift).max() <= 1.02
+        assert after.footprint.area == pytest.approx(before.footprint.area, rel=0.01)
+        assert after.height_m == before.height_m and not after.footprint.equals(before.footprint)
+    again, _ = script.perturbed_city(city, 1.0, 3.0, tx, seed=1)  # the seed decides every draw
+    assert all(a.footprint.equals(b.footprint) for a, b in zip(again.buildings, moved.buildings, strict=True))
+
+
 def test_traced_prior_script_traces_the_located_and_true_transmitters(fixture_unet, tmp_path, run_script, capsys):
     argv = ("--dataset", "fixture", "--max-maps", "1", "--rays", "2e4", "--refine-m", "4", "--refine-rays", "1e4")
     argv += ("--drjit-threads", "1")
