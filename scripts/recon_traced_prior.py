@@ -224,40 +224,52 @@ def box_around(points_xy: np.ndarray, yaw: float, pad_m: float) -> np.ndarray:
     return np.array([uc * cs - vc * sn, uc * sn + vc * cs, np.ptp(u) / 2 + pad_m, np.ptp(v) / 2 + pad_m, yaw])
 
 
-def best_box(centres_xy: np.ndarray, points: torch.Tensor, want: torch.Tensor, cell_m: float) -> np.ndarray:
-    """Of the boxes around ``centres_xy`` at each of YAWS_RAD (padded by 0, ¼ or ½ a cell), the
+def best_box(
+    centres_xy: np.ndarray, points: torch.Tensor, want: torch.Tensor, cell_m: float, yaws_rad: np.ndarray
+) -> np.ndarray:
+    """Of the boxes around ``centres_xy`` at each of ``yaws_rad`` (padded by 0, ¼ or ½ a cell), the
     one under which the fewest cells break what the raster shows."""
-    cands = np.array([box_around(centres_xy, yaw, pad) for yaw in YAWS_RAD for pad in (0, cell_m / 4, cell_m / 2)])
+    cands = np.array([box_around(centres_xy, yaw, pad) for yaw in yaws_rad for pad in (0, cell_m / 4, cell_m / 2)])
     broken = [int((margins(points, want, torch.tensor(b[None])) <= 0).sum()) for b in cands]
     return cands[int(np.argmin(broken))]
 
 
-def refine(points: torch.Tensor, want: torch.Tensor, boxes: np.ndarray, steps: int = 150) -> np.ndarray:
-    """``boxes`` moved, sized and turned by Adam so that they rasterise as shown: a logistic loss
-    on the cells' margins, the cells around the patch weighted 3 ×, so that the boxes err
-    inwards, where a cell of its own can fill what they miss."""
-    p = torch.tensor(boxes[:, [0, 1, 4]], requires_grad=True)
+def refine(
+    points: torch.Tensor, want: torch.Tensor, boxes: np.ndarray, turn: bool = True, steps: int = 150
+) -> np.ndarray:
+    """``boxes`` moved, sized and (with ``turn``) turned by Adam so that they rasterise as shown:
+    a logistic loss on the cells' margins, the cells around the patch weighted 3 ×, so that the
+    boxes err inwards, where a cell of its own can fill what they miss."""
+    centre = torch.tensor(boxes[:, :2], requires_grad=True)
     log_half = torch.tensor(np.log(np.maximum(boxes[:, 2:4], 0.3)), requires_grad=True)
+    yaw = torch.tensor(boxes[:, 4:], requires_grad=turn)
     weight = torch.where(want > 0, 1.0, 3.0)
-    opt = torch.optim.Adam([p, log_half], lr=0.05)
+    opt = torch.optim.Adam([centre, log_half] + ([yaw] if turn else []), lr=0.05)
     for _ in range(steps):
-        b = torch.cat([p[:, :2], torch.exp(log_half), p[:, 2:]], dim=1)
+        b = torch.cat([centre, torch.exp(log_half), yaw], dim=1)
         loss = (weight * torch.nn.functional.softplus(-20 * margins(points, want, b, soft_m=0.25))).mean()
         opt.zero_grad()
         loss.backward()
         opt.step()
     with torch.no_grad():
-        return torch.cat([p[:, :2], torch.exp(log_half), p[:, 2:]], dim=1).numpy()
+        return torch.cat([centre, torch.exp(log_half), yaw], dim=1).numpy()
 
 
 def fit_patch(
-    cells: np.ndarray, around: np.ndarray, kind: np.ndarray, grid: GridSpec, max_boxes: int = 6
+    cells: np.ndarray,
+    around: np.ndarray,
+    kind: np.ndarray,
+    grid: GridSpec,
+    yaws_rad: np.ndarray = YAWS_RAD,
+    turn: bool = True,
+    max_boxes: int = 6,
 ) -> tuple[np.ndarray, np.ndarray] | None:
     """Oriented boxes ``(K, 5)`` for one roof patch (:func:`roof_patches`) and the patch cells
     they leave uncovered, or ``None`` where they spill onto a cell around it. Greedy: each round
-    puts a box on the largest connected piece of the cells still uncovered, at the yaw (1° steps)
-    under which it breaks the fewest cells, and refines all the boxes together; it stops when at
-    most one cell in twenty is uncovered, or at ``max_boxes``."""
+    puts a box on the largest connected piece of the cells still uncovered, at the yaw of
+    ``yaws_rad`` (by default every degree) under which it breaks the fewest cells, and refines
+    all the boxes together (turning them too, with ``turn``); it stops when at most one cell
+    in twenty is uncovered, or at ``max_boxes``."""
     points = torch.tensor(raster_samples(np.concatenate([cells, around]), grid))
     want = torch.tensor(np.concatenate([np.ones(len(cells)), kind]).astype(float))
     x0, y0 = grid.origin_m
@@ -272,8 +284,8 @@ def fit_patch(
         piece = lab[tuple(cells.T)] == 1 + int(np.argmax(ndimage.sum(mask, lab, range(1, count + 1))))
         # the new box is placed on its piece alone: the patch's other cells neither count for it nor against it
         keep = np.concatenate([piece, np.ones(len(around), bool)])
-        boxes = np.vstack([boxes, best_box(centres_xy[piece], points[keep], want[keep], grid.cell_m)])
-        boxes = refine(points, want, boxes)
+        boxes = np.vstack([boxes, best_box(centres_xy[piece], points[keep], want[keep], grid.cell_m, yaws_rad)])
+        boxes = refine(points, want, boxes, turn)
         m = margins(points, want, torch.tensor(boxes)).numpy()
         missed = m[:n] <= 0
         if missed.sum() <= n // 20:
@@ -283,19 +295,34 @@ def fit_patch(
     return boxes, cells[missed]
 
 
-def city_from_oriented_boxes(height_m: np.ndarray, observed: np.ndarray, grid: GridSpec, like: City) -> City:
+def city_from_oriented_boxes(
+    height_m: np.ndarray, observed: np.ndarray, grid: GridSpec, like: City, scene_yaws: bool = False
+) -> City:
     """The city an observation shows, with the walls turned as its roofs suggest: per 4-connected
     patch of one observed roof height, up to six oriented boxes fitted so that they rasterise
     back to the patch (:func:`fit_patch`); the patch cells they miss, and every cell of a patch
     no boxes fit without spilling onto its neighbours, as cell squares. So the city rasterises
     to the height map as :func:`city_from_height_map`'s does, save where boxes and squares of one
-    patch together cover a neighbour's cell, but a wall can stand at any angle."""
+    patch together cover a neighbour's cell, but a wall can stand at any angle.
+
+    With ``scene_yaws``, a second pass fits each patch again with its boxes held at the
+    scene's prevailing yaws (:func:`prevailing_yaws` of the first pass's boxes, ± 3° in 1°
+    steps), and keeps that fit where it covers as many of the patch's cells: a street grid
+    turns the buildings of a block, or of a whole procedural scene, alike, which one patch's
+    few cells cannot show."""
     x0, y0 = grid.origin_m
     c = grid.cell_m
-    shown = np.where(observed, height_m, 0.0)
+    patches = roof_patches(np.where(observed, height_m, 0.0))
+    fits = [fit_patch(cells, around, kind, grid) for cells, around, kind, _ in patches]
+    if scene_yaws:
+        near = np.radians(np.arange(-3.0, 4.0))
+        yaws = np.unique(np.round((prevailing_yaws(fits)[:, None] + near).ravel() % (np.pi / 2), 6))
+        for k, (cells, around, kind, _) in enumerate(patches):
+            again = fit_patch(cells, around, kind, grid, yaws, turn=False)
+            if fit_quality(again, len(cells)) >= fit_quality(fits[k], len(cells)):
+                fits[k] = again
     buildings = []
-    for cells, around, kind, h in roof_patches(shown):
-        fit = fit_patch(cells, around, kind, grid)
+    for (cells, _, _, h), fit in zip(patches, fits, strict=True):
         rest = cells if fit is None else fit[1]
         pieces = [] if fit is None else [oriented_rectangle(*box) for box in fit[0]]
         pieces += [square(x0 + j * c, y0 + i * c, x0 + (j + 1) * c, y0 + (i + 1) * c) for i, j in rest]
@@ -304,6 +331,31 @@ def city_from_oriented_boxes(height_m: np.ndarray, observed: np.ndarray, grid: G
             for k, piece in enumerate(pieces)
         ]
     return like.with_buildings(buildings, source=f"oriented boxes fitted to the height map of {like.name}")
+
+
+def fit_quality(fit: tuple[np.ndarray, np.ndarray] | None, cells: int) -> int:
+    """How many of a patch's ``cells`` a :func:`fit_patch` result covers by boxes (0 for none)."""
+    return 0 if fit is None else cells - len(fit[1])
+
+
+def prevailing_yaws(fits: list[tuple[np.ndarray, np.ndarray] | None], share: float = 0.15) -> np.ndarray:
+    """The yaws [rad, modulo 90°] at which at least ``share`` of the fitted boxes' plan area
+    stands within ±2°: the peaks of the area's histogram in 1° bins, smoothed over 5 bins, each
+    taken as the area-weighted mean of the boxes' yaws within 3° of it."""
+    boxes = np.concatenate([f[0] for f in fits if f is not None] or [np.zeros((0, 5))])
+    if not len(boxes):
+        return np.zeros(0)
+    degrees = np.degrees(boxes[:, 4]) % 90
+    area = 4 * boxes[:, 2] * boxes[:, 3]
+    histogram = np.histogram(degrees, bins=90, range=(0, 90), weights=area)[0]
+    smooth = sum(np.roll(histogram, k) for k in range(-2, 3))
+    peaks = (smooth >= np.roll(smooth, 1)) & (smooth > np.roll(smooth, -1)) & (smooth >= share * area.sum())
+    out = []
+    for peak in np.flatnonzero(peaks) + 0.5:
+        off = (degrees - peak + 45) % 90 - 45  # signed, modulo 90°
+        near = np.abs(off) <= 3
+        out.append((peak + np.average(off[near], weights=area[near])) % 90)
+    return np.radians(np.array(out))
 
 
 def oriented_rectangle(cx: float, cy: float, half_along: float, half_across: float, yaw_rad: float) -> Polygon:
@@ -442,6 +494,11 @@ def main(argv: list[str] | None = None) -> int:
         "observation's height map (which no observation holds below the grid's cell; full geometry only)",
     )
     p.add_argument(
+        "--scene-yaws",
+        action="store_true",
+        help="with --city oriented: fit each roof patch again at the scene's prevailing yaws, kept where as good",
+    )
+    p.add_argument(
         "--perturb-shift-m",
         type=float,
         default=0.0,
@@ -470,6 +527,8 @@ def main(argv: list[str] | None = None) -> int:
     positions = [v for v in args.positions.split(",") if v]
     if not positions or set(positions) - {"located", "true"}:
         p.error(f"--positions {args.positions!r}: give located, true or both")
+    if args.scene_yaws and args.city != "oriented":
+        p.error(f"--scene-yaws fits oriented boxes: give --city oriented, not {args.city}")
     if args.city_cell_m and args.city == "true":
         p.error(f"--city-cell-m {args.city_cell_m:g} rasterises the scene for --city height-map or oriented, not true")
     perturbing = args.perturb_shift_m > 0 or args.perturb_rotate_deg > 0
@@ -531,7 +590,7 @@ def main(argv: list[str] | None = None) -> int:
             city = city_from_height_map(shown[1], shown[2], shown[0], city)
         elif args.city == "oriented":
             t_fit = time.perf_counter()
-            city = city_from_oriented_boxes(shown[1], shown[2], shown[0], city)
+            city = city_from_oriented_boxes(shown[1], shown[2], shown[0], city, scene_yaws=args.scene_yaws)
             fitted = sum(b.tags["fitted"] == "True" for b in city.buildings)
             print(
                 f"field {i}: {fitted} oriented boxes and {len(city.buildings) - fitted} cell squares fitted in "
@@ -613,7 +672,7 @@ def main(argv: list[str] | None = None) -> int:
         + (", fitted by oriented boxes" if args.city == "oriented" else "")
         if args.city_cell_m
         else CITY_WORDS[args.city]
-    )
+    ) + (", a second pass at the scene's prevailing yaws" if args.scene_yaws else "")
     if perturbing:
         city_words += (
             f", each building moved by up to ±{args.perturb_shift_m:g} m in x and y and turned by up to "

@@ -325,6 +325,18 @@ def test_traced_prior_script_fits_oriented_boxes_that_rasterise_back_to_the_heig
     hidden = observed.copy()
     hidden[:, 8:] = False  # an unseen roof is not in the city
     assert all(b.height_m == 18.0 for b in script.city_from_oriented_boxes(height, hidden, grid, like).buildings)
+    # a second pass holds the boxes at the scene's prevailing yaws: here the one building's
+    again = script.city_from_oriented_boxes(height, observed, grid, like, scene_yaws=True)
+    assert np.array_equal(rasterize_city(again, grid).height_m, height)
+    boxes = lambda *rows: (np.array(rows, float), np.zeros((0, 2)))  # noqa: E731
+    yaws = script.prevailing_yaws(
+        [
+            boxes([0, 0, 5, 5, np.radians(10.2)], [9, 9, 1, 1, np.radians(50.5)]),
+            None,
+            boxes([3, 3, 5, 5, np.radians(99.6)]),
+        ]
+    )
+    assert np.degrees(yaws) == pytest.approx([9.9])  # 50.5 degrees holds under 15 % of the area
 
 
 def test_traced_prior_script_moves_each_building_by_at_most_the_shift_asked():

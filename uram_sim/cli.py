@@ -677,7 +677,12 @@ def cmd_bench_closed_loop(args: argparse.Namespace) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="uram-sim", description=__doc__)
+    parser = argparse.ArgumentParser(
+        prog="uram-sim",
+        description="uram-sim: a physics-simulated drone gym for active 3D radio-map reconstruction.",
+        epilog="Start with `uram-sim demo` (one closed-loop episode with the shipped policy and UNet); "
+        "`uram-sim dataset info uram-150` describes the dataset; `uram-sim VERB --help` tells each verb's flags.",
+    )
     verbs = parser.add_subparsers(dest="verb", required=True)
 
     city = verbs.add_parser("city", help="generate, import, show and measure cities").add_subparsers(
