@@ -16,7 +16,9 @@ field from there with the dataset's own Sionna RT settings, through one of three
   the nearest outside cell's value;
 - ``--city oriented``: the same height map, with each patch of one roof height fitted by oriented
   boxes (up to six, at any angle) that rasterise back to it, so that walls keep an angle the
-  cells square off (:func:`city_from_oriented_boxes`);
+  cells square off (:func:`city_from_oriented_boxes`; ``--scene-yaws`` adds a pass at the
+  scene's prevailing yaws, ``--geometry-only`` scores the boxes against the scene's own in
+  ``geometry.csv`` and ``geometry.md`` and traces nothing);
 - ``--city true``: the scene's own city, which no observation holds (an upper bound);
   ``--perturb-shift-m`` and ``--perturb-rotate-deg`` move and turn each of its buildings at
   random first, which measures how exactly the walls must stand.
@@ -51,11 +53,13 @@ from __future__ import annotations
 import argparse
 import csv
 import time
+from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import shapely
 import torch
 from scipy import ndimage
 from shapely import affinity
@@ -71,7 +75,7 @@ from uram_sim.bench.recon_offline import (
     seed_reconstructor,
 )
 from uram_sim.city.cityfile import load_city
-from uram_sim.city.cuboids import cuboid_city
+from uram_sim.city.cuboids import Box, cuboid_city
 from uram_sim.city.grid import GridSpec
 from uram_sim.city.model import Building, City
 from uram_sim.city.raster import rasterize_city
@@ -365,6 +369,39 @@ def oriented_rectangle(cx: float, cy: float, half_along: float, half_across: flo
     )
 
 
+def yaw_off_deg(plan: Polygon, yaw_rad: float) -> float:
+    """How far [deg, 0–45] the walls of the rectangle ``plan`` are turned from ``yaw_rad``, modulo 90°."""
+    (x0, y0), (x1, y1) = np.asarray(plan.exterior.coords)[:2]
+    off = (np.degrees(np.arctan2(y1 - y0, x1 - x0) - yaw_rad)) % 90
+    return float(min(off, 90 - off))
+
+
+def fitted_geometry(city: City, scene_boxes: Sequence[Box], shown_height_m: np.ndarray, grid: GridSpec) -> dict:
+    """How :func:`city_from_oriented_boxes`'s ``city`` stands against the scene's own boxes: the
+    median yaw error of its oriented boxes (each against the scene box it overlaps most), the
+    height map's (every box at 0°), the share of the built area in oriented boxes, and how many
+    cells it rasterises otherwise than ``shown_height_m``."""
+    tree = shapely.STRtree([b.polygon for b in scene_boxes])
+    fitted = [b.footprint for b in city.buildings if b.tags["fitted"] == "True"]
+    errors = []
+    for plan in fitted:
+        near = tree.query(plan)
+        if len(near):
+            best = max(near, key=lambda k: plan.intersection(scene_boxes[k].polygon).area)
+            errors.append(yaw_off_deg(plan, scene_boxes[best].yaw_rad))
+    built = sum(b.footprint.area for b in city.buildings)
+    return {
+        "oriented_boxes": len(fitted),
+        "cell_squares": len(city.buildings) - len(fitted),
+        "oriented_area_share": sum(f.area for f in fitted) / built if built else 0.0,
+        "yaw_error_deg_median": float(np.median(errors)) if errors else float("nan"),
+        "height_map_yaw_error_deg_median": float(
+            np.median([min(np.degrees(b.yaw_rad) % 90, 90 - np.degrees(b.yaw_rad) % 90) for b in scene_boxes])
+        ),
+        "cells_off": int((rasterize_city(city, grid).height_m != shown_height_m).sum()),
+    }
+
+
 def perturbed_city(
     city: City, shift_m: float, rotate_deg: float, transmitter_m: np.ndarray, seed: int
 ) -> tuple[City, int]:
@@ -499,6 +536,12 @@ def main(argv: list[str] | None = None) -> int:
         help="with --city oriented: fit each roof patch again at the scene's prevailing yaws, kept where as good",
     )
     p.add_argument(
+        "--geometry-only",
+        action="store_true",
+        help="with --city oriented: fit the boxes and score them against the scene's own (geometry.csv, "
+        "geometry.md), tracing nothing",
+    )
+    p.add_argument(
         "--perturb-shift-m",
         type=float,
         default=0.0,
@@ -527,6 +570,8 @@ def main(argv: list[str] | None = None) -> int:
     positions = [v for v in args.positions.split(",") if v]
     if not positions or set(positions) - {"located", "true"}:
         p.error(f"--positions {args.positions!r}: give located, true or both")
+    if args.geometry_only and args.city != "oriented":
+        p.error(f"--geometry-only scores fitted oriented boxes: give --city oriented, not {args.city}")
     if args.scene_yaws and args.city != "oriented":
         p.error(f"--scene-yaws fits oriented boxes: give --city oriented, not {args.city}")
     if args.city_cell_m and args.city == "true":
@@ -568,12 +613,13 @@ def main(argv: list[str] | None = None) -> int:
     if table.is_file() and next(csv.reader(table.read_text().splitlines())) != header:
         raise ValueError(f"{table} has other columns than this script writes; give another --out-dir")
     done = {int(r["map"]) for r in csv.DictReader(table.read_text().splitlines())} if table.is_file() else set()
-    if not table.is_file():
+    if not table.is_file() and not args.geometry_only:
         with table.open("w", newline="") as f:
             csv.writer(f).writerow(header)
     picked = benchmark_fields(len(maps.target), args.max_maps)
+    geometry: list[dict] = []
     for n, i in enumerate(picked, start=1):
-        if i in done:
+        if i in done and not args.geometry_only:
             continue
         scene, t = index[i]
         truth, valid = maps.target[i], maps.valid[i]
@@ -586,6 +632,14 @@ def main(argv: list[str] | None = None) -> int:
             fine_height = rasterize_city(cuboid_city(city).boxes, fine).height_m
             shown = (fine, fine_height, np.ones(fine.shape, bool))
             inside_height_m = at_cell_centres(fine_height, fine, grid)
+        if args.geometry_only:
+            fitted_city = city_from_oriented_boxes(shown[1], shown[2], shown[0], city, scene_yaws=args.scene_yaws)
+            geometry.append(
+                {"map": i, "scene": scene["id"], "source": scene["source"]}
+                | fitted_geometry(fitted_city, cuboid_city(city).boxes, np.where(shown[2], shown[1], 0), shown[0])
+            )
+            print(f"[{n}/{len(picked)}] field {i}: {geometry[-1]}", flush=True)
+            continue
         if args.city == "height-map":
             city = city_from_height_map(shown[1], shown[2], shown[0], city)
         elif args.city == "oriented":
@@ -662,6 +716,9 @@ def main(argv: list[str] | None = None) -> int:
             + (f" (located {off['tracer[located]']:.1f} m off)" if "located" in positions else ""),
             flush=True,
         )
+    if args.geometry_only:
+        write_geometry(out, geometry, args.scene_yaws, args.city_cell_m or grid.cell_m)
+        return 0
     search = (
         f"refined by a trace-based pattern search of steps {args.refine_m} m at {args.refine_rays:.0e} rays a candidate"
         if steps_m
@@ -718,6 +775,30 @@ def write_summary(out: Path, picked: list[int], how: str, layer_heights_m: tuple
         )
     atomic_write_text(out / "summary.md", "\n".join(lines) + "\n")
     print("\n".join(lines))
+
+
+def write_geometry(out: Path, rows: list[dict], scene_yaws: bool, cell_m: float) -> None:
+    """``geometry.csv`` (a row a field, :func:`fitted_geometry`) and ``geometry.md`` (the same as a table)."""
+    header = list(rows[0])
+    lines = [",".join(header)] + [",".join(str(r[k]) for k in header) for r in rows]
+    atomic_write_text(out / "geometry.csv", "\n".join(lines) + "\n")
+    how = "with a second pass at the scene's prevailing yaws" if scene_yaws else "one pass"
+    md = [
+        f"# Oriented boxes fitted to the {cell_m:g} m height map ({how}), against the scene's own boxes\n",
+        "`scripts/recon_traced_prior.py --city oriented --geometry-only`. Yaw errors are modulo 90°, each fitted box "
+        "against the scene box it overlaps most; the height map's boxes all stand at 0°.\n",
+        "| field | source | yaw off, fitted boxes (median °) | yaw off, height map's boxes (median °) | "
+        "oriented boxes | cell squares | built area in oriented boxes | cells rasterised otherwise |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    md += [
+        f"| {r['map']} | {r['source']} | {r['yaw_error_deg_median']:.1f} | "
+        f"{r['height_map_yaw_error_deg_median']:.1f} | "
+        f"{r['oriented_boxes']} | {r['cell_squares']} | {r['oriented_area_share']:.2f} | {r['cells_off']} |"
+        for r in rows
+    ]
+    atomic_write_text(out / "geometry.md", "\n".join(md) + "\n")
+    print("\n".join(md))
 
 
 if __name__ == "__main__":

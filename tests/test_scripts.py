@@ -383,6 +383,16 @@ def test_traced_prior_script_traces_the_located_and_true_transmitters(fixture_un
     with pytest.raises(SystemExit):
         run_script("recon_traced_prior", "--refine-m", "8,four", "--out-dir", str(tmp_path))
     assert "--refine-m '8,four': give steps in metres separated by commas" in capsys.readouterr().err
+    geometry = tmp_path / "geometry"
+    run_script("recon_traced_prior", *argv[:4], "--unet", f"bayes_unet@{fixture_unet}", "--city", "oriented",
+               "--geometry-only", "--out-dir", str(geometry))  # fmt: skip
+    (row,) = _rows(geometry / "geometry.csv")
+    assert int(row["oriented_boxes"]) + int(row["cell_squares"]) > 0 and 0 <= float(row["oriented_area_share"]) <= 1
+    assert 0 <= float(row["yaw_error_deg_median"]) <= 45 and int(row["cells_off"]) >= 0
+    assert not (geometry / "rows.csv").exists() and "| yaw off, fitted boxes" in (geometry / "geometry.md").read_text()
+    with pytest.raises(SystemExit):
+        run_script("recon_traced_prior", "--geometry-only", "--out-dir", str(tmp_path))
+    assert "--geometry-only scores fitted oriented boxes: give --city oriented" in capsys.readouterr().err
 
 
 def test_traced_prior_script_fits_a_trace_to_the_samples():
