@@ -318,9 +318,10 @@ def city_from_oriented_boxes(
     c = grid.cell_m
     patches = roof_patches(np.where(observed, height_m, 0.0))
     fits = [fit_patch(cells, around, kind, grid) for cells, around, kind, _ in patches]
-    if scene_yaws:
+    prevailing = prevailing_yaws(fits) if scene_yaws else np.zeros(0)  # none where no patch took boxes
+    if len(prevailing):
         near = np.radians(np.arange(-3.0, 4.0))
-        yaws = np.unique(np.round((prevailing_yaws(fits)[:, None] + near).ravel() % (np.pi / 2), 6))
+        yaws = np.unique(np.round((prevailing[:, None] + near).ravel() % (np.pi / 2), 6))
         for k, (cells, around, kind, _) in enumerate(patches):
             again = fit_patch(cells, around, kind, grid, yaws, turn=False)
             if fit_quality(again, len(cells)) >= fit_quality(fits[k], len(cells)):
