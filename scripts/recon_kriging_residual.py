@@ -178,7 +178,13 @@ class KrigingResidualUNet(BayesianUNet):
 
 def kriging_front(dataset: str) -> KrigingFront:
     """The front end on the dataset's grid."""
-    return KrigingFront(grid_from_doc(load_manifest(dataset_dir(dataset))["grid"]))
+    return front_on(grid_from_doc(load_manifest(dataset_dir(dataset))["grid"]))
+
+
+@functools.lru_cache(maxsize=8)
+def front_on(grid: GridSpec) -> KrigingFront:
+    """The front end on ``grid``, one per grid, so that its cell centres are computed once."""
+    return KrigingFront(grid)
 
 
 @contextlib.contextmanager
@@ -248,7 +254,7 @@ class KrigingReconstructor:
     name = "kriging"
 
     def reconstruct(self, observation: Observation) -> Belief:
-        front = KrigingFront(observation.grid)
+        front = front_on(observation.grid)
         radio, observed = (torch.from_numpy(np.asarray(a)) for a in (observation.radio, observation.radio_observed))
         mean, var = (t[0] for t in front.posterior(radio[None].float(), observed[None], variance=True))
         noise = np.full(radio.shape, front.hyperprior.noise, np.float32)

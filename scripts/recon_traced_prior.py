@@ -52,6 +52,8 @@ from __future__ import annotations
 
 import argparse
 import csv
+import inspect
+import io
 import time
 from collections.abc import Sequence
 from dataclasses import replace
@@ -95,8 +97,10 @@ CITY_WORDS = {
     "true": "the scene's own city",
 }
 SEED_OFFSET = 2_000_003  # far from the build's seeds and from truth_noise_floor's
-RASTER_SAMPLES = 4  # rasterize_city's samples per cell edge, so that a fit is scored as it rasterises
+# rasterize_city's samples per cell edge, so that a fit is scored as the city rasterises
+RASTER_SAMPLES = inspect.signature(rasterize_city).parameters["supersample"].default
 YAWS_RAD = np.radians(np.arange(0.0, 90.0, 1.0))
+BOX, CELL = "oriented box", "cell square"  # the "piece" tag of city_from_oriented_boxes' buildings
 GROUND, LOWER = -1, -2  # kinds of the cells around a roof patch: the ground's, or a lower building's
 
 
@@ -215,8 +219,14 @@ def margins(points: torch.Tensor, want: torch.Tensor, boxes: torch.Tensor, soft_
     rasterises as shown): a patch cell (``want`` 1) half covered, a ground cell less than half,
     a lower building's cell touched at no sample."""
     union = 1 - torch.prod(1 - box_hits(points, boxes, soft_m), dim=2)
-    cov, top = union.mean(1), union.max(1).values
-    return torch.where(want > 0, cov - 0.5, torch.where(want == GROUND, 0.5 - cov, 0.5 - top))
+    return cell_margins(union.mean(1), union.max(1).values, want)
+
+
+def cell_margins(cover: torch.Tensor, top: torch.Tensor, want: torch.Tensor) -> torch.Tensor:
+    """:func:`margins` from each cell's covered share ``cover`` and its most covered sample
+    ``top`` (along dimension 0, any shape after it)."""
+    want = want.reshape(-1, *[1] * (cover.dim() - 1))
+    return torch.where(want > 0, cover - 0.5, torch.where(want == GROUND, 0.5 - cover, 0.5 - top))
 
 
 def box_around(points_xy: np.ndarray, yaw: float, pad_m: float) -> np.ndarray:
@@ -234,8 +244,9 @@ def best_box(
     """Of the boxes around ``centres_xy`` at each of ``yaws_rad`` (padded by 0, ¼ or ½ a cell), the
     one under which the fewest cells break what the raster shows."""
     cands = np.array([box_around(centres_xy, yaw, pad) for yaw in yaws_rad for pad in (0, cell_m / 4, cell_m / 2)])
-    broken = [int((margins(points, want, torch.tensor(b[None])) <= 0).sum()) for b in cands]
-    return cands[int(np.argmin(broken))]
+    hits = box_hits(points, torch.tensor(cands))  # (cells, samples, candidates): each candidate alone
+    broken = (cell_margins(hits.mean(1), hits.max(1).values, want) <= 0).sum(0)
+    return cands[int(torch.argmin(broken))]
 
 
 def refine(
@@ -276,8 +287,7 @@ def fit_patch(
     in twenty is uncovered, or at ``max_boxes``."""
     points = torch.tensor(raster_samples(np.concatenate([cells, around]), grid))
     want = torch.tensor(np.concatenate([np.ones(len(cells)), kind]).astype(float))
-    x0, y0 = grid.origin_m
-    centres_xy = np.stack([x0 + (cells[:, 1] + 0.5) * grid.cell_m, y0 + (cells[:, 0] + 0.5) * grid.cell_m], -1)
+    centres_xy = np.stack([xy[tuple(cells.T)] for xy in grid.cell_centers()], -1)
     boxes = np.zeros((0, 5))
     missed = np.ones(len(cells), bool)
     n = len(cells)
@@ -332,10 +342,15 @@ def city_from_oriented_boxes(
         pieces = [] if fit is None else [oriented_rectangle(*box) for box in fit[0]]
         pieces += [square(x0 + j * c, y0 + i * c, x0 + (j + 1) * c, y0 + (i + 1) * c) for i, j in rest]
         buildings += [
-            Building(f"o{len(buildings) + k}", piece, h, tags={"fitted": str(k < len(pieces) - len(rest))})
+            Building(f"o{len(buildings) + k}", piece, h, tags={"piece": BOX if k < len(pieces) - len(rest) else CELL})
             for k, piece in enumerate(pieces)
         ]
     return like.with_buildings(buildings, source=f"oriented boxes fitted to the height map of {like.name}")
+
+
+def oriented_boxes(city: City) -> list[Polygon]:
+    """The plans of :func:`city_from_oriented_boxes`' oriented boxes, without its cell squares."""
+    return [b.footprint for b in city.buildings if b.tags.get("piece") == BOX]
 
 
 def fit_quality(fit: tuple[np.ndarray, np.ndarray] | None, cells: int) -> int:
@@ -370,11 +385,16 @@ def oriented_rectangle(cx: float, cy: float, half_along: float, half_across: flo
     )
 
 
+def off_grid_deg(angle_rad: float) -> float:
+    """How far [deg, 0–45] walls at ``angle_rad`` stand from the nearest multiple of 90°."""
+    off = np.degrees(angle_rad) % 90
+    return float(min(off, 90 - off))
+
+
 def yaw_off_deg(plan: Polygon, yaw_rad: float) -> float:
     """How far [deg, 0–45] the walls of the rectangle ``plan`` are turned from ``yaw_rad``, modulo 90°."""
     (x0, y0), (x1, y1) = np.asarray(plan.exterior.coords)[:2]
-    off = (np.degrees(np.arctan2(y1 - y0, x1 - x0) - yaw_rad)) % 90
-    return float(min(off, 90 - off))
+    return off_grid_deg(np.arctan2(y1 - y0, x1 - x0) - yaw_rad)
 
 
 def fitted_geometry(city: City, scene_boxes: Sequence[Box], shown_height_m: np.ndarray, grid: GridSpec) -> dict:
@@ -383,7 +403,7 @@ def fitted_geometry(city: City, scene_boxes: Sequence[Box], shown_height_m: np.n
     height map's (every box at 0°), the share of the built area in oriented boxes, and how many
     cells it rasterises otherwise than ``shown_height_m``."""
     tree = shapely.STRtree([b.polygon for b in scene_boxes])
-    fitted = [b.footprint for b in city.buildings if b.tags["fitted"] == "True"]
+    fitted = oriented_boxes(city)
     errors = []
     for plan in fitted:
         near = tree.query(plan)
@@ -396,9 +416,7 @@ def fitted_geometry(city: City, scene_boxes: Sequence[Box], shown_height_m: np.n
         "cell_squares": len(city.buildings) - len(fitted),
         "oriented_area_share": sum(f.area for f in fitted) / built if built else 0.0,
         "yaw_error_deg_median": float(np.median(errors)) if errors else float("nan"),
-        "height_map_yaw_error_deg_median": float(
-            np.median([min(np.degrees(b.yaw_rad) % 90, 90 - np.degrees(b.yaw_rad) % 90) for b in scene_boxes])
-        ),
+        "height_map_yaw_error_deg_median": float(np.median([off_grid_deg(b.yaw_rad) for b in scene_boxes])),
         "cells_off": int((rasterize_city(city, grid).height_m != shown_height_m).sum()),
     }
 
@@ -425,6 +443,19 @@ def perturbed_city(
             fp, kept = b.footprint, kept + 1
         moved.append(replace(b, footprint=fp))
     return city.with_buildings(moved, source=f"{city.name}, each building moved ±{shift_m:g} m, ±{rotate_deg:g}°"), kept
+
+
+def shown_heights(
+    obs: Observation, city: City, cell_m: float | None
+) -> tuple[tuple[GridSpec, np.ndarray, np.ndarray], np.ndarray]:
+    """``((grid, roof heights, cells seen), heights at the observation's cell centres)`` of what
+    a city is rebuilt from: the observation's height map, or with ``cell_m`` the scene's boxes
+    rasterised at that cell size [m] (which no observation holds), all seen."""
+    if not cell_m:
+        return (obs.grid, obs.height_m, obs.height_observed), obs.height_m
+    fine = fine_grid(obs.grid, cell_m)
+    fine_height = rasterize_city(cuboid_city(city).boxes, fine).height_m
+    return (fine, fine_height, np.ones(fine.shape, bool)), at_cell_centres(fine_height, fine, obs.grid)
 
 
 def fine_grid(grid: GridSpec, cell_m: float) -> GridSpec:
@@ -528,8 +559,7 @@ def main(argv: list[str] | None = None) -> int:
         "--city-cell-m",
         type=float,
         help="with --city height-map or oriented: rasterise the scene's boxes at this cell size [m] instead of "
-        "taking the "
-        "observation's height map (which no observation holds below the grid's cell; full geometry only)",
+        "taking the observation's height map (which no observation holds below the grid's cell; full geometry only)",
     )
     p.add_argument(
         "--scene-yaws",
@@ -597,6 +627,25 @@ def main(argv: list[str] | None = None) -> int:
     maps, grid = load_maps(args.dataset, splits=("rl", "eval"))
     index = field_sources(manifest, maps.scene)
     bench = OfflineBenchConfig(dataset=args.dataset, max_maps=args.max_maps)
+    picked = benchmark_fields(len(maps.target), args.max_maps)
+    out = Path(args.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    if args.geometry_only:  # no tracer, no reconstructor
+        geometry = []
+        for n, i in enumerate(picked, start=1):
+            scene, _ = index[i]
+            obs, _ = observe_field(maps, grid, i, SETTING, bench)
+            city = load_city(folder / scene["city"])
+            (shown_grid, height_m, observed), _ = shown_heights(obs, city, args.city_cell_m)
+            fitted = city_from_oriented_boxes(height_m, observed, shown_grid, city, scene_yaws=args.scene_yaws)
+            scene_boxes = cuboid_city(city).boxes
+            geometry.append(
+                {"map": i, "scene": scene["id"], "source": scene["source"]}
+                | fitted_geometry(fitted, scene_boxes, np.where(observed, height_m, 0), shown_grid)
+            )
+            print(f"[{n}/{len(picked)}] field {i}: {geometry[-1]}", flush=True)
+        write_geometry(out, geometry, args.scene_yaws, shown_grid.cell_m)
+        return 0
     free_space = free_space_for_dataset(FreeSpaceConfig(), args.dataset, grid)
     radio = replace(RadioConfig(**manifest["config"]["radio"]), samples_per_tx=int(args.rays), runs=1)
     tracer = SionnaTracer(radio, threads=args.drjit_threads)
@@ -608,45 +657,27 @@ def main(argv: list[str] | None = None) -> int:
     header = columns(len(grid.layer_heights_m))
     origin = np.array([*grid.origin_m, 0.0])
 
-    out = Path(args.out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     table = out / "rows.csv"
     if table.is_file() and next(csv.reader(table.read_text().splitlines())) != header:
         raise ValueError(f"{table} has other columns than this script writes; give another --out-dir")
     done = {int(r["map"]) for r in csv.DictReader(table.read_text().splitlines())} if table.is_file() else set()
-    if not table.is_file() and not args.geometry_only:
+    if not table.is_file():
         with table.open("w", newline="") as f:
             csv.writer(f).writerow(header)
-    picked = benchmark_fields(len(maps.target), args.max_maps)
-    geometry: list[dict] = []
     for n, i in enumerate(picked, start=1):
-        if i in done and not args.geometry_only:
+        if i in done:
             continue
         scene, t = index[i]
         truth, valid = maps.target[i], maps.valid[i]
         obs, _ = observe_field(maps, grid, i, SETTING, bench)
         city = load_city(folder / scene["city"])
-        inside_height_m = obs.height_m  # the heights at the cells' centres, for the cells inside the boxes
-        shown = (grid, obs.height_m, obs.height_observed)  # the grid, the heights and the cells seen
-        if args.city_cell_m:
-            fine = fine_grid(grid, args.city_cell_m)
-            fine_height = rasterize_city(cuboid_city(city).boxes, fine).height_m
-            shown = (fine, fine_height, np.ones(fine.shape, bool))
-            inside_height_m = at_cell_centres(fine_height, fine, grid)
-        if args.geometry_only:
-            fitted_city = city_from_oriented_boxes(shown[1], shown[2], shown[0], city, scene_yaws=args.scene_yaws)
-            geometry.append(
-                {"map": i, "scene": scene["id"], "source": scene["source"]}
-                | fitted_geometry(fitted_city, cuboid_city(city).boxes, np.where(shown[2], shown[1], 0), shown[0])
-            )
-            print(f"[{n}/{len(picked)}] field {i}: {geometry[-1]}", flush=True)
-            continue
+        (shown_grid, height_m, observed), inside_height_m = shown_heights(obs, city, args.city_cell_m)
         if args.city == "height-map":
-            city = city_from_height_map(shown[1], shown[2], shown[0], city)
+            city = city_from_height_map(height_m, observed, shown_grid, city)
         elif args.city == "oriented":
             t_fit = time.perf_counter()
-            city = city_from_oriented_boxes(shown[1], shown[2], shown[0], city, scene_yaws=args.scene_yaws)
-            fitted = sum(b.tags["fitted"] == "True" for b in city.buildings)
+            city = city_from_oriented_boxes(height_m, observed, shown_grid, city, scene_yaws=args.scene_yaws)
+            fitted = len(oriented_boxes(city))
             print(
                 f"field {i}: {fitted} oriented boxes and {len(city.buildings) - fitted} cell squares fitted in "
                 f"{time.perf_counter() - t_fit:.0f} s",
@@ -717,9 +748,6 @@ def main(argv: list[str] | None = None) -> int:
             + (f" (located {off['tracer[located]']:.1f} m off)" if "located" in positions else ""),
             flush=True,
         )
-    if args.geometry_only:
-        write_geometry(out, geometry, args.scene_yaws, args.city_cell_m or grid.cell_m)
-        return 0
     search = (
         f"refined by a trace-based pattern search of steps {args.refine_m} m at {args.refine_rays:.0e} rays a candidate"
         if steps_m
@@ -780,9 +808,11 @@ def write_summary(out: Path, picked: list[int], how: str, layer_heights_m: tuple
 
 def write_geometry(out: Path, rows: list[dict], scene_yaws: bool, cell_m: float) -> None:
     """``geometry.csv`` (a row a field, :func:`fitted_geometry`) and ``geometry.md`` (the same as a table)."""
-    header = list(rows[0])
-    lines = [",".join(header)] + [",".join(str(r[k]) for k in header) for r in rows]
-    atomic_write_text(out / "geometry.csv", "\n".join(lines) + "\n")
+    table = io.StringIO()
+    writer = csv.DictWriter(table, list(rows[0]), lineterminator="\n")
+    writer.writeheader()
+    writer.writerows(rows)
+    atomic_write_text(out / "geometry.csv", table.getvalue())
     how = "with a second pass at the scene's prevailing yaws" if scene_yaws else "one pass"
     md = [
         f"# Oriented boxes fitted to the {cell_m:g} m height map ({how}), against the scene's own boxes\n",

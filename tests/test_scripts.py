@@ -315,7 +315,7 @@ def test_traced_prior_script_fits_oriented_boxes_that_rasterise_back_to_the_heig
     observed = np.ones(height.shape, bool)
     city = script.city_from_oriented_boxes(height, observed, grid, like)
     assert np.array_equal(rasterize_city(city, grid).height_m, height)  # what the observation shows, cell for cell
-    fitted = [b.footprint for b in city.buildings if b.tags["fitted"] == "True" and b.height_m == 18.0]
+    fitted = [f for f in script.oriented_boxes(city) if f.intersects(turned)]
     assert fitted, "the turned building is fitted by oriented boxes, not cell squares"
     edge = np.diff(np.array(max(fitted, key=lambda f: f.area).exterior.coords)[:2], axis=0)[0]
     yaw = np.degrees(np.arctan2(edge[1], edge[0])) % 90
